@@ -1,0 +1,52 @@
+# sam3d-vla. `make demo` and `make test` each set themselves up from nothing.
+SHELL := /bin/bash
+.DEFAULT_GOAL := help
+
+VENV ?= .venv
+PY := $(VENV)/bin/python
+# A Python 3.12: $(PYTHON312) if given, else python3.12 on PATH if it runs, else pyenv's newest 3.12.
+PYTHON312 ?= $(shell for c in python3.12 $$(ls -d $$HOME/.pyenv/versions/3.12*/bin/python3.12 2>/dev/null | sort -V -r) \
+	$$(command -v pyenv >/dev/null && pyenv prefix 3.12 2>/dev/null | sed 's|$$|/bin/python3.12|'); do \
+	"$$c" -c 'import sys; assert sys.version_info[:2] == (3, 12)' >/dev/null 2>&1 && { echo "$$c"; break; }; done)
+STAMP := $(VENV)/.sam3d-installed-$(shell cat pyproject.toml constraints.txt | sha256sum | cut -c1-16)
+export HF_HUB_OFFLINE ?= 1
+export TOKENIZERS_PARALLELISM ?= false
+DEMO_DIR ?= demo_out
+PYTEST_ARGS ?=
+
+.PHONY: help install test test-all lint format bench demo reproduce-libero clean
+
+help:  ## list the targets
+	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  make %-18s %s\n", $$1, $$2}'
+
+$(STAMP): pyproject.toml constraints.txt
+	@test -n "$(PYTHON312)" || { echo "error: no Python 3.12 found (PATH or pyenv). Install one, or pass PYTHON312=/path/to/python3.12" >&2; exit 1; }
+	@test -x $(PY) || { echo "creating $(VENV) with $(PYTHON312)"; "$(PYTHON312)" -m venv $(VENV); }
+	$(PY) -m pip install -q --upgrade pip setuptools wheel
+	$(PY) -m pip install -q -c constraints.txt -e '.[dev]'
+	@rm -f $(VENV)/.sam3d-installed-*; touch $@
+
+install: $(STAMP)  ## make the venv (Python 3.12) and install the package editable with the dev extra
+
+test: install  ## run the test suite (slow/gpu tiers skipped with a reason)
+	$(PY) -m pytest -q $(PYTEST_ARGS)
+
+test-all: install  ## also run the slow tier (long CPU runs)
+	$(PY) -m pytest -q --run-slow $(PYTEST_ARGS)
+
+lint: install  ## ruff check + format check
+	$(PY) -m ruff check .
+	$(PY) -m ruff format --check .
+
+format: install  ## ruff autofix + format
+	$(PY) -m ruff check --fix .
+	$(PY) -m ruff format .
+
+bench: install  ## run every benchmark in benchmarks/ (prints BENCH lines)
+	@set -e; for b in benchmarks/*.py; do echo "== $$b"; $(PY) $$b; done
+
+demo: install  ## annotate and train on the bundled sample with tiny models (a few minutes on a CPU)
+	$(PY) -m annotate.demo --out $(DEMO_DIR)
+
+clean:  ## remove build outputs (not the venv)
+	rm -rf $(DEMO_DIR) .pytest_cache build *.egg-info

@@ -1,0 +1,175 @@
+"""`manifest.json`: what a feature store holds and how it was made.
+
+The manifest is the first thing both stages read. `train/` checks its camera order, student grid,
+teacher dimension and format version against the policy before step 1; `sam3d verify` checks the rest.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from datetime import UTC, datetime
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from schemas.version import FORMAT_VERSION, parse_version
+
+
+class _Model(BaseModel):
+    # Unknown keys are an error: a typo in a hand-edited manifest must not pass silently.
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class SourceRef(_Model):
+    """The dataset the store annotates."""
+
+    kind: Literal["lerobot", "rosbag1", "rosbag2", "mcap", "calvin"]
+    path: str | None = Field(None, description="Local path of the source as given to `sam3d annotate`.")
+    repo_id: str | None = Field(None, description="Hub repo id, when the source is a LeRobot hub dataset.")
+    revision: str | None = Field(None, description="Hub revision (commit) of the source, when known.")
+    fingerprint: str = Field(
+        description="sha256 over the source's identifying bytes (for LeRobot: meta/info.json, "
+        "meta/tasks.parquet, the episodes metadata and every data file's size); changes when the data does."
+    )
+    dataset_root: str = Field(
+        description="Where train/ finds the LeRobot v3 dataset: 'dataset' (inside the store, for a "
+        "converted bag/MCAP/CALVIN source) or the source's own root."
+    )
+
+    @model_validator(mode="after")
+    def _has_location(self) -> SourceRef:
+        if self.path is None and self.repo_id is None:
+            raise ValueError("a source needs a path or a repo_id")
+        return self
+
+
+class StudentGrid(_Model):
+    """The student's image-token grid: pi0 resizes each camera with padding to `input_size` and cuts
+    `patch_size` patches, giving `grid_h x grid_w` tokens per camera in raster order."""
+
+    input_size: int = 224
+    patch_size: int = 14
+    grid_h: int = 16
+    grid_w: int = 16
+    resize: Literal["resize_with_pad"] = "resize_with_pad"
+
+    @property
+    def tokens_per_camera(self) -> int:
+        return self.grid_h * self.grid_w
+
+    @model_validator(mode="after")
+    def _consistent(self) -> StudentGrid:
+        if self.input_size % self.patch_size or self.input_size // self.patch_size != self.grid_h:
+            raise ValueError(
+                f"grid {self.grid_h}x{self.grid_w} does not follow from input {self.input_size} / "
+                f"patch {self.patch_size}"
+            )
+        if self.grid_h != self.grid_w:
+            raise ValueError("pi0's image grid is square")
+        return self
+
+
+class TeacherSpec(_Model):
+    """The frozen teacher whose tokens are the alignment targets."""
+
+    name: str = Field(description="e.g. 'sam3d-dinov2-vitl14-reg4' or 'dinov2-vitl14-reg4' (public DINOv2).")
+    weights_sha256: str = Field(description="sha256 of the safetensors file the teacher was loaded from.")
+    block: int = Field(description="Transformer block whose output gives the tokens (1-based; 24 = last).")
+    input_size: int = Field(518, description="Teacher input resolution in pixels (square).")
+    dim: int = Field(description="D_T, the token width (1024 for ViT-L).")
+    patch_grid: int = Field(37, description="Teacher patch grid side before resampling (518 / 14 = 37).")
+    input_mode: Literal["full", "crop"] = "full"
+    projection: bool = Field(False, description="SAM 3D's learned projection + index embedding applied.")
+    resample: Literal["bilinear"] = "bilinear"
+    antialias: bool = False
+    normalized: Literal[True] = Field(True, description="Targets are L2-normalised per token before storing.")
+
+
+class TokenMaskRule(_Model):
+    """How a pixel mask becomes a token mask on the student grid."""
+
+    tau: float = Field(0.5, ge=0.0, le=1.0, description="A cell is an object token when the mask covers >= tau of it.")
+    dilation: int = Field(0, ge=0, description="Cells of dilation applied to the token mask (0 = none).")
+
+
+class TokenPackSpec(_Model):
+    """How teacher tokens are stored: one safetensors pack per episode."""
+
+    dtype: Literal["float16", "float32", "int8"] = "float16"
+    # int8 packs store a per-token fp32 scale (`scales`, shape K) beside `tokens` (K x D_T):
+    # value = int8 * scale. fp16/fp32 packs hold `tokens` alone.
+    per_token_scale: bool = False
+    sparse: Literal[True] = Field(True, description="Only object tokens are stored, in camera and raster order.")
+
+    @model_validator(mode="after")
+    def _scale_iff_int8(self) -> TokenPackSpec:
+        if (self.dtype == "int8") != self.per_token_scale:
+            raise ValueError("per_token_scale is required for int8 packs and only for them")
+        return self
+
+
+class StepRecord(_Model):
+    """One annotation step as it ran: name, version and config, hashed so a changed setting is visible."""
+
+    name: str
+    version: str
+    config: dict[str, Any] = Field(default_factory=dict)
+    config_hash: str
+    model_ids: list[str] = Field(default_factory=list)
+    weight_hashes: dict[str, str] = Field(default_factory=dict)
+
+    @model_validator(mode="after")
+    def _hash_matches(self) -> StepRecord:
+        if self.config_hash != config_hash(self.config):
+            raise ValueError(f"step {self.name}: config_hash does not match its config")
+        return self
+
+
+class Manifest(_Model):
+    format_version: str = FORMAT_VERSION
+    package_version: str
+    created: datetime = Field(default_factory=lambda: datetime.now(UTC))
+    source: SourceRef
+    fps: float = Field(gt=0)
+    episodes: list[int] = Field(description="Episode indices this store is planned to hold (sorted, unique).")
+    cameras: list[str] = Field(description="Camera feature keys in the student's order.")
+    student_grid: StudentGrid = StudentGrid()
+    teacher: TeacherSpec
+    token_mask: TokenMaskRule = TokenMaskRule()
+    token_pack: TokenPackSpec = TokenPackSpec()
+    steps: list[StepRecord] = Field(default_factory=list)
+
+    @field_validator("format_version")
+    @classmethod
+    def _version_form(cls, v: str) -> str:
+        parse_version(v)
+        return v
+
+    @field_validator("episodes")
+    @classmethod
+    def _sorted_unique(cls, v: list[int]) -> list[int]:
+        if v != sorted(set(v)) or any(e < 0 for e in v):
+            raise ValueError("episodes must be sorted, unique and non-negative")
+        return v
+
+    @field_validator("cameras")
+    @classmethod
+    def _camera_keys(cls, v: list[str]) -> list[str]:
+        if not v:
+            raise ValueError("a store needs at least one camera")
+        if len(set(v)) != len(v):
+            raise ValueError(f"duplicate camera keys: {v}")
+        bad = [c for c in v if not c.startswith("observation.images.")]
+        if bad:
+            raise ValueError(f"camera keys must be LeRobot image features 'observation.images.*': {bad}")
+        return v
+
+    def to_json(self) -> str:
+        return self.model_dump_json(indent=2) + "\n"
+
+
+def config_hash(config: dict[str, Any]) -> str:
+    """A stable short hash of a step's config (sorted-key JSON)."""
+    blob = json.dumps(config, sort_keys=True, separators=(",", ":"), default=str).encode()
+    return hashlib.sha256(blob).hexdigest()[:16]
