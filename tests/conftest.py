@@ -1,0 +1,62 @@
+"""Session fixtures: real-format datasets written by the real libraries, and the test tiers."""
+
+from __future__ import annotations
+
+import os
+
+# Nothing may reach a model or dataset hub from the tests (set before lerobot/transformers import).
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("HF_DATASETS_OFFLINE", "1")
+os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
+os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
+os.environ.setdefault("USE_HUB_KERNELS", "0")
+
+from pathlib import Path  # noqa: E402
+
+import pytest  # noqa: E402
+
+PROJECT_ROOT = Path(__file__).resolve().parents[1]
+SHARED_SAMPLES = PROJECT_ROOT.parent / "shared" / "samples"
+
+
+def pytest_addoption(parser):
+    parser.addoption("--run-slow", action="store_true", help="run tests marked slow (long CPU runs)")
+
+
+def pytest_collection_modifyitems(config, items):
+    import torch
+
+    skip_slow = pytest.mark.skip(reason="slow tier: long CPU run; use --run-slow (make test-all)")
+    skip_gpu = pytest.mark.skip(reason="gpu tier: needs a CUDA GPU, none present")
+    for item in items:
+        if "slow" in item.keywords and not config.getoption("--run-slow"):
+            item.add_marker(skip_slow)
+        if "gpu" in item.keywords and not torch.cuda.is_available():
+            item.add_marker(skip_gpu)
+
+
+@pytest.fixture(scope="session")
+def shared_samples() -> Path:
+    """`../shared/samples/` beside the project (real files from other projects). A user's clone has none."""
+    if not SHARED_SAMPLES.is_dir():
+        pytest.skip(f"real sample files not present at {SHARED_SAMPLES} (only in the development checkout)")
+    return SHARED_SAMPLES
+
+
+@pytest.fixture(scope="session")
+def synthetic_episodes():
+    """Four scripted pick-and-place episodes (two cameras, one of them non-square) with ground truth."""
+    from annotate.samples import make_episode
+
+    return [make_episode(seed=i, n_frames=30) for i in range(4)]
+
+
+@pytest.fixture(scope="session")
+def lerobot_dataset_root(tmp_path_factory, synthetic_episodes) -> Path:
+    """A LeRobot v3 dataset of `synthetic_episodes`, written by lerobot's own writer (AV1 videos, 2 cameras,
+    state, action, 4 tasks). Read-only for tests: copy it before changing anything."""
+    from annotate.samples import write_lerobot_dataset
+
+    root = tmp_path_factory.mktemp("lerobot") / "synthetic"
+    write_lerobot_dataset(root, synthetic_episodes)
+    return root
