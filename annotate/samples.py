@@ -245,3 +245,94 @@ if __name__ == "__main__":
     args = p.parse_args()
     ds, _ = make_dataset(args.out, args.episodes, args.frames)
     print(f"wrote {ds.meta.total_episodes} episodes, {ds.meta.total_frames} frames to {args.out}")
+
+
+# ---------------------------------------------------------------------------------------------------
+# A small feature store over a sample dataset, for tests and benchmarks of stage two without running the
+# annotation models. Token masks come from the ground-truth masks through the student-grid rule; targets
+# come from a fixed random "colour teacher" (cell colour -> D_T), so they are learnable from the pixels.
+
+
+def colour_teacher_tokens(frame: np.ndarray, grid, dim: int, seed: int = 0) -> np.ndarray:
+    """`H W 3` uint8 -> `L D` unit tokens: each cell's mean colour on the letterboxed canvas, through a
+    fixed random two-layer map. Deterministic; a stand-in for SAM 3D where no teacher needs to run."""
+    import torch
+
+    from lerobot.policies.common.vla_utils import resize_with_pad_torch
+
+    img = torch.from_numpy(frame).float()[None] / 255.0
+    canvas = resize_with_pad_torch(img, grid.input_size, grid.input_size)[0].numpy()  # S S 3
+    p = grid.patch_size
+    cells = canvas.reshape(grid.grid_h, p, grid.grid_w, p, 3).mean(axis=(1, 3)).reshape(-1, 3)
+    rng = np.random.default_rng(seed)
+    w1, w2 = rng.normal(size=(3, 64)), rng.normal(size=(64, dim))
+    tok = np.tanh((cells - 0.5) * 4 @ w1) @ w2
+    return (tok / np.linalg.norm(tok, axis=1, keepdims=True)).astype(np.float32)
+
+
+def write_sample_store(
+    store_root: str | Path,
+    dataset_root: str | Path,
+    episodes: list[SyntheticEpisode],
+    dim: int = 64,
+    dtype: str = "float16",
+    tau: float = 0.5,
+    grid=None,
+    cameras: list[str] | None = None,
+    drop_target_every: int = 7,
+):
+    """Write a complete store for `episodes` (already written to `dataset_root` by `write_lerobot_dataset`).
+    Every `drop_target_every`-th frame is recorded as 'target not found' (empty token mask)."""
+    from schemas import codec, grid as gridlib
+    from schemas.manifest import Manifest, SourceRef, StudentGrid, TeacherSpec, TokenMaskRule, TokenPackSpec
+    from schemas.records import EpisodeSubtasks, Subtask
+    from schemas.store import StoreWriter
+
+    grid = grid or StudentGrid()
+    cameras = cameras or list(episodes[0].frames)
+    rule = TokenMaskRule(tau=tau)
+    manifest = Manifest(
+        package_version="0.1.0",
+        source=SourceRef(kind="lerobot", path=str(dataset_root), fingerprint="sample", dataset_root=str(dataset_root)),
+        fps=episodes[0].fps,
+        episodes=list(range(len(episodes))),
+        cameras=cameras,
+        student_grid=grid,
+        teacher=TeacherSpec(name="colour-teacher", weights_sha256="0" * 64, block=1, input_size=grid.input_size,
+                            dim=dim, patch_grid=grid.grid_h),
+        token_mask=rule,
+        token_pack=TokenPackSpec(dtype=dtype, per_token_scale=dtype == "int8"),
+    )
+    writer = StoreWriter.create(store_root, manifest)
+    index = 0
+    for e, ep in enumerate(episodes):
+        subtasks = EpisodeSubtasks(
+            episode_index=e, instruction=ep.instruction, length=ep.length, backend="ground-truth",
+            assignment="gripper_events",
+            subtasks=[Subtask(text=f"put the {t} on the {d}", target=t, destination=d, start_frame=s, end_frame=f)
+                      for (s, f), (t, d) in zip(ep.subtask_spans, ep.targets, strict=True)],
+        )
+        rows, toks = [], []
+        writer.begin_episode(e)
+        for t in range(ep.length):
+            k = subtasks.subtask_of_frame(t)
+            target = ep.targets[k][0]
+            for cam in cameras:
+                mask = ep.masks[cam][target][t]
+                found = t % drop_target_every != drop_target_every - 1 and mask.any()
+                tm = gridlib.token_mask(mask, grid, rule) if found else np.zeros(grid.tokens_per_camera, bool)
+                tokens = colour_teacher_tokens(ep.frames[cam][t], grid, dim)[tm]
+                ys, xs = np.nonzero(mask)
+                rows.append({
+                    "episode_index": e, "frame_index": t, "index": index + t, "camera": cam, "subtask_index": k,
+                    "has_target": bool(found),
+                    "box": [float(xs.min()), float(ys.min()), float(xs.max() + 1), float(ys.max() + 1)] if found else None,
+                    "score": 1.0 if found else None,
+                    "mask_height": mask.shape[0], "mask_width": mask.shape[1],
+                    "mask_rle": codec.rle_encode(mask) if found else [],
+                    "token_mask": codec.bitmap_pack(tm),
+                })
+                toks.append(tokens)
+        writer.write_episode(subtasks, rows, toks)
+        index += ep.length
+    return writer

@@ -1,0 +1,68 @@
+"""`sam3d schema export` and `sam3d verify`."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+
+from schemas.manifest import Manifest
+from schemas.records import EpisodeSubtasks, FrameRow, JournalEntry, SubtaskSpec
+
+SCHEMAS = {
+    "manifest": Manifest,
+    "episode_subtasks": EpisodeSubtasks,
+    "frame_row": FrameRow,
+    "journal_entry": JournalEntry,
+    "subtask_spec": SubtaskSpec,
+}
+
+schema_app = typer.Typer(help="The store contract as JSON Schema.", no_args_is_help=True)
+
+
+@schema_app.callback()
+def _schema() -> None:
+    """The store contract as JSON Schema."""
+
+
+@schema_app.command("export")
+def export(
+    out_dir: Path = typer.Argument(..., help="Folder to write <name>.schema.json files into (created if missing)."),
+) -> None:
+    """Write one JSON Schema file per store record type: manifest, episode_subtasks, frame_row,
+    journal_entry, subtask_spec."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for name, model in SCHEMAS.items():
+        schema = model.model_json_schema()
+        schema["$schema"] = "https://json-schema.org/draft/2020-12/schema"
+        path = out_dir / f"{name}.schema.json"
+        path.write_text(json.dumps(schema, indent=2) + "\n")
+        typer.echo(f"wrote {path}")
+
+
+verify_app = typer.Typer()
+
+
+@verify_app.command("verify")
+def verify(
+    store: Path = typer.Argument(..., help="The feature store folder (holds manifest.json)."),
+    checksums: bool = typer.Option(True, help="Recompute every file's sha256 against the journal (--no-checksums skips it)."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="Print only the problems and the verdict."),
+) -> None:
+    """Check STORE against the contract and print every problem with its path.
+
+    Exit code 0: complete; 3: incomplete but consistent (resume the annotate run); 1: corrupt."""
+    from rich.progress import Progress
+
+    from schemas.verify import verify_store
+
+    with Progress(transient=True, disable=quiet) as bar:
+        task = bar.add_task("verifying episodes", total=None)
+        report = verify_store(store, checksums=checksums, progress=lambda n, t: bar.update(task, completed=n, total=t))
+    for p in report.problems:
+        typer.echo(str(p), err=True)
+    verdict = {0: "complete", 3: "incomplete (resumable)", 1: "CORRUPT"}[report.exit_code]
+    typer.echo(f"{store}: {verdict}: {report.episodes_done}/{report.episodes_planned} episodes done, "
+               f"{report.rows} rows, {report.tokens} object tokens, {len(report.problems)} problem(s)")
+    raise typer.Exit(report.exit_code)

@@ -1,0 +1,72 @@
+"""The student's image geometry, as the store records it: where a camera's pixels land on pi0's token grid.
+
+lerobot's pi0 (`lerobot.policies.common.vla_utils.resize_with_pad_torch`, an exact copy of openpi's)
+scales a camera frame by `1 / max(W/out_w, H/out_h)`, truncates the scaled size to integers, and pads it
+centred (the odd pixel at the bottom/right) with black to `out_h x out_w`. `Letterbox` reproduces that
+arithmetic so token masks line up with the tokens the student sees; padded cells are never object tokens.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from schemas.manifest import StudentGrid, TokenMaskRule
+
+
+@dataclass(frozen=True)
+class Letterbox:
+    src_h: int
+    src_w: int
+    out_h: int
+    out_w: int
+    resized_h: int
+    resized_w: int
+    pad_top: int
+    pad_left: int
+
+    @classmethod
+    def of(cls, src_h: int, src_w: int, out_h: int, out_w: int) -> Letterbox:
+        ratio = max(src_w / out_w, src_h / out_h)
+        rh, rw = int(src_h / ratio), int(src_w / ratio)
+        return cls(src_h, src_w, out_h, out_w, rh, rw, (out_h - rh) // 2, (out_w - rw) // 2)
+
+
+def _overlap(n_src: int, resized: int, pad: int, n_cells: int, cell: int) -> np.ndarray:
+    """`n_src n_cells`: length of overlap between source pixel k's footprint on the padded canvas and cell c."""
+    scale = resized / n_src
+    lo = pad + np.arange(n_src) * scale
+    hi = lo + scale
+    c_lo = np.arange(n_cells) * cell
+    c_hi = c_lo + cell
+    return np.clip(np.minimum(hi[:, None], c_hi[None, :]) - np.maximum(lo[:, None], c_lo[None, :]), 0.0, None)
+
+
+def cell_coverage(mask: np.ndarray, grid: StudentGrid) -> np.ndarray:
+    """`H W` bool pixel mask -> `grid_h grid_w` fraction of each token cell's area the mask covers, on the
+    letterboxed canvas (area-exact: each source pixel is a rectangle on the canvas)."""
+    h, w = mask.shape
+    lb = Letterbox.of(h, w, grid.input_size, grid.input_size)
+    oy = _overlap(h, lb.resized_h, lb.pad_top, grid.grid_h, grid.patch_size)
+    ox = _overlap(w, lb.resized_w, lb.pad_left, grid.grid_w, grid.patch_size)
+    covered = oy.T @ np.asarray(mask, dtype=np.float64) @ ox
+    return covered / float(grid.patch_size**2)
+
+
+def token_mask(mask: np.ndarray, grid: StudentGrid, rule: TokenMaskRule) -> np.ndarray:
+    """`H W` bool -> `grid_h*grid_w` bool in raster order: cells covered >= tau, dilated by `rule.dilation`
+    cells (a square structuring element), never extending into letterbox padding."""
+    cov = cell_coverage(mask, grid)
+    tokens = cov >= rule.tau if rule.tau > 0 else cov > 0
+    if rule.dilation:
+        from scipy.ndimage import binary_dilation
+
+        tokens = binary_dilation(tokens, iterations=rule.dilation, structure=np.ones((3, 3), bool))
+        tokens &= valid_cells(mask.shape, grid)
+    return tokens.ravel()
+
+
+def valid_cells(shape: tuple[int, int], grid: StudentGrid) -> np.ndarray:
+    """`grid_h grid_w` bool: cells that hold any image (not only letterbox padding)."""
+    return cell_coverage(np.ones(shape, bool), grid) > 0
