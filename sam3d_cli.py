@@ -33,6 +33,8 @@ class LazyGroup(TyperGroup):
         obj = getattr(importlib.import_module(module), attr)
         cmd = typer.main.get_command(obj) if isinstance(obj, typer.Typer) else obj
         cmd.name = cmd_name
+        # Shell completion is offered once, by the root, not by every subcommand.
+        cmd.params = [p for p in cmd.params if p.name not in ("install_completion", "show_completion")]
         cmd.short_help = cmd.short_help or short_help
         return cmd
 
