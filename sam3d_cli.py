@@ -52,7 +52,9 @@ app = typer.Typer(
 
 @app.callback()
 def _root(
-    version: bool = typer.Option(False, "--version", help="Print the sam3d-vla version and exit.", is_eager=True),
+    version: bool = typer.Option(
+        False, "--version", help="Print the sam3d-vla version and exit.", is_eager=True
+    ),
 ) -> None:
     if version:
         from importlib.metadata import version as _v

@@ -106,7 +106,10 @@ def make_episode(
     # Place objects on a jittered grid so they never overlap at the start.
     slots = [(0.2, 0.25), (0.5, 0.25), (0.8, 0.25), (0.2, 0.72), (0.5, 0.72), (0.8, 0.72)]
     order = rng.permutation(len(slots))
-    pos = {n: np.array(slots[order[i]], dtype=np.float64) + rng.uniform(-0.03, 0.03, 2) for i, n in enumerate(names)}
+    pos = {
+        n: np.array(slots[order[i]], dtype=np.float64) + rng.uniform(-0.03, 0.03, 2)
+        for i, n in enumerate(names)
+    }
     start_pos = {n: p.copy() for n, p in pos.items()}
 
     n_sub = len(pairs)
@@ -214,8 +217,12 @@ def write_lerobot_dataset(
     root = Path(root)
     fps = episodes[0].fps
     ds = LeRobotDataset.create(
-        repo_id=repo_id, fps=fps, features=lerobot_features(episodes[0], use_videos), root=root,
-        robot_type="synthetic", use_videos=use_videos,
+        repo_id=repo_id,
+        fps=fps,
+        features=lerobot_features(episodes[0], use_videos),
+        root=root,
+        robot_type="synthetic",
+        use_videos=use_videos,
     )
     for ep in episodes:
         for t in range(ep.length):
@@ -257,7 +264,6 @@ def colour_teacher_tokens(frame: np.ndarray, grid, dim: int, seed: int = 0) -> n
     """`H W 3` uint8 -> `L D` unit tokens: each cell's mean colour on the letterboxed canvas, through a
     fixed random two-layer map. Deterministic; a stand-in for SAM 3D where no teacher needs to run."""
     import torch
-
     from lerobot.policies.common.vla_utils import resize_with_pad_torch
 
     img = torch.from_numpy(frame).float()[None] / 255.0
@@ -283,7 +289,8 @@ def write_sample_store(
 ):
     """Write a complete store for `episodes` (already written to `dataset_root` by `write_lerobot_dataset`).
     Every `drop_target_every`-th frame is recorded as 'target not found' (empty token mask)."""
-    from schemas import codec, grid as gridlib
+    from schemas import codec
+    from schemas import grid as gridlib
     from schemas.manifest import Manifest, SourceRef, StudentGrid, TeacherSpec, TokenMaskRule, TokenPackSpec
     from schemas.records import EpisodeSubtasks, Subtask
     from schemas.store import StoreWriter
@@ -293,13 +300,21 @@ def write_sample_store(
     rule = TokenMaskRule(tau=tau)
     manifest = Manifest(
         package_version="0.1.0",
-        source=SourceRef(kind="lerobot", path=str(dataset_root), fingerprint="sample", dataset_root=str(dataset_root)),
+        source=SourceRef(
+            kind="lerobot", path=str(dataset_root), fingerprint="sample", dataset_root=str(dataset_root)
+        ),
         fps=episodes[0].fps,
         episodes=list(range(len(episodes))),
         cameras=cameras,
         student_grid=grid,
-        teacher=TeacherSpec(name="colour-teacher", weights_sha256="0" * 64, block=1, input_size=grid.input_size,
-                            dim=dim, patch_grid=grid.grid_h),
+        teacher=TeacherSpec(
+            name="colour-teacher",
+            weights_sha256="0" * 64,
+            block=1,
+            input_size=grid.input_size,
+            dim=dim,
+            patch_grid=grid.grid_h,
+        ),
         token_mask=rule,
         token_pack=TokenPackSpec(dtype=dtype, per_token_scale=dtype == "int8"),
     )
@@ -307,10 +322,15 @@ def write_sample_store(
     index = 0
     for e, ep in enumerate(episodes):
         subtasks = EpisodeSubtasks(
-            episode_index=e, instruction=ep.instruction, length=ep.length, backend="ground-truth",
+            episode_index=e,
+            instruction=ep.instruction,
+            length=ep.length,
+            backend="ground-truth",
             assignment="gripper_events",
-            subtasks=[Subtask(text=f"put the {t} on the {d}", target=t, destination=d, start_frame=s, end_frame=f)
-                      for (s, f), (t, d) in zip(ep.subtask_spans, ep.targets, strict=True)],
+            subtasks=[
+                Subtask(text=f"put the {t} on the {d}", target=t, destination=d, start_frame=s, end_frame=f)
+                for (s, f), (t, d) in zip(ep.subtask_spans, ep.targets, strict=True)
+            ],
         )
         rows, toks = [], []
         writer.begin_episode(e)
@@ -323,15 +343,24 @@ def write_sample_store(
                 tm = gridlib.token_mask(mask, grid, rule) if found else np.zeros(grid.tokens_per_camera, bool)
                 tokens = colour_teacher_tokens(ep.frames[cam][t], grid, dim)[tm]
                 ys, xs = np.nonzero(mask)
-                rows.append({
-                    "episode_index": e, "frame_index": t, "index": index + t, "camera": cam, "subtask_index": k,
-                    "has_target": bool(found),
-                    "box": [float(xs.min()), float(ys.min()), float(xs.max() + 1), float(ys.max() + 1)] if found else None,
-                    "score": 1.0 if found else None,
-                    "mask_height": mask.shape[0], "mask_width": mask.shape[1],
-                    "mask_rle": codec.rle_encode(mask) if found else [],
-                    "token_mask": codec.bitmap_pack(tm),
-                })
+                rows.append(
+                    {
+                        "episode_index": e,
+                        "frame_index": t,
+                        "index": index + t,
+                        "camera": cam,
+                        "subtask_index": k,
+                        "has_target": bool(found),
+                        "box": [float(xs.min()), float(ys.min()), float(xs.max() + 1), float(ys.max() + 1)]
+                        if found
+                        else None,
+                        "score": 1.0 if found else None,
+                        "mask_height": mask.shape[0],
+                        "mask_width": mask.shape[1],
+                        "mask_rle": codec.rle_encode(mask) if found else [],
+                        "token_mask": codec.bitmap_pack(tm),
+                    }
+                )
                 toks.append(tokens)
         writer.write_episode(subtasks, rows, toks)
         index += ep.length

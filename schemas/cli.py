@@ -28,7 +28,9 @@ def _schema() -> None:
 
 @schema_app.command("export")
 def export(
-    out_dir: Path = typer.Argument(..., help="Folder to write <name>.schema.json files into (created if missing)."),
+    out_dir: Path = typer.Argument(
+        ..., help="Folder to write <name>.schema.json files into (created if missing)."
+    ),
 ) -> None:
     """Write one JSON Schema file per store record type: manifest, episode_subtasks, frame_row,
     journal_entry, subtask_spec."""
@@ -47,7 +49,9 @@ verify_app = typer.Typer()
 @verify_app.command("verify")
 def verify(
     store: Path = typer.Argument(..., help="The feature store folder (holds manifest.json)."),
-    checksums: bool = typer.Option(True, help="Recompute every file's sha256 against the journal (--no-checksums skips it)."),
+    checksums: bool = typer.Option(
+        True, help="Recompute every file's sha256 against the journal (--no-checksums skips it)."
+    ),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="Print only the problems and the verdict."),
 ) -> None:
     """Check STORE against the contract and print every problem with its path.
@@ -59,10 +63,14 @@ def verify(
 
     with Progress(transient=True, disable=quiet) as bar:
         task = bar.add_task("verifying episodes", total=None)
-        report = verify_store(store, checksums=checksums, progress=lambda n, t: bar.update(task, completed=n, total=t))
+        report = verify_store(
+            store, checksums=checksums, progress=lambda n, t: bar.update(task, completed=n, total=t)
+        )
     for p in report.problems:
         typer.echo(str(p), err=True)
     verdict = {0: "complete", 3: "incomplete (resumable)", 1: "CORRUPT"}[report.exit_code]
-    typer.echo(f"{store}: {verdict}: {report.episodes_done}/{report.episodes_planned} episodes done, "
-               f"{report.rows} rows, {report.tokens} object tokens, {len(report.problems)} problem(s)")
+    typer.echo(
+        f"{store}: {verdict}: {report.episodes_done}/{report.episodes_planned} episodes done, "
+        f"{report.rows} rows, {report.tokens} object tokens, {len(report.problems)} problem(s)"
+    )
     raise typer.Exit(report.exit_code)

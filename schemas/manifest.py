@@ -89,7 +89,9 @@ class TeacherSpec(_Model):
 class TokenMaskRule(_Model):
     """How a pixel mask becomes a token mask on the student grid."""
 
-    tau: float = Field(0.5, ge=0.0, le=1.0, description="A cell is an object token when the mask covers >= tau of it.")
+    tau: float = Field(
+        0.5, ge=0.0, le=1.0, description="A cell is an object token when the mask covers >= tau of it."
+    )
     dilation: int = Field(0, ge=0, description="Cells of dilation applied to the token mask (0 = none).")
 
 
@@ -100,7 +102,9 @@ class TokenPackSpec(_Model):
     # int8 packs store a per-token fp32 scale (`scales`, shape K) beside `tokens` (K x D_T):
     # value = int8 * scale. fp16/fp32 packs hold `tokens` alone.
     per_token_scale: bool = False
-    sparse: Literal[True] = Field(True, description="Only object tokens are stored, in camera and raster order.")
+    sparse: Literal[True] = Field(
+        True, description="Only object tokens are stored, in camera and raster order."
+    )
 
     @model_validator(mode="after")
     def _scale_iff_int8(self) -> TokenPackSpec:

@@ -34,7 +34,9 @@ class Subtask(SubtaskSpec):
     @model_validator(mode="after")
     def _ordered(self) -> Subtask:
         if self.end_frame < self.start_frame:
-            raise ValueError(f"subtask {self.text!r}: end_frame {self.end_frame} < start_frame {self.start_frame}")
+            raise ValueError(
+                f"subtask {self.text!r}: end_frame {self.end_frame} < start_frame {self.start_frame}"
+            )
         return self
 
 
@@ -45,8 +47,10 @@ class EpisodeSubtasks(_Model):
     instruction: str
     length: int = Field(ge=1, description="Frames in the episode.")
     subtasks: list[Subtask] = Field(min_length=1)
-    backend: str = Field(description="Decomposer that produced the subtasks: rules, openai:<model>, local:<path>, "
-                         "or '<backend>+rules-fallback' when the rules replaced an invalid LLM answer.")
+    backend: str = Field(
+        description="Decomposer that produced the subtasks: rules, openai:<model>, local:<path>, "
+        "or '<backend>+rules-fallback' when the rules replaced an invalid LLM answer."
+    )
     assignment: Literal["gripper_events", "proportional", "dataset_spans", "single"] = Field(
         description="How frames were assigned to subtasks."
     )
@@ -63,7 +67,9 @@ class EpisodeSubtasks(_Model):
                 )
             expected = s.end_frame + 1
         if expected != self.length:
-            raise ValueError(f"episode {self.episode_index}: subtasks end at frame {expected - 1}, length is {self.length}")
+            raise ValueError(
+                f"episode {self.episode_index}: subtasks end at frame {expected - 1}, length is {self.length}"
+            )
         return self
 
     def subtask_of_frame(self, frame_index: int) -> int:
@@ -91,12 +97,16 @@ class FrameRow(_Model):
     camera: str
     subtask_index: int = Field(ge=-1, description="-1: no subtask (never written by annotate; reserved).")
     has_target: bool = Field(description="False: the target object was not found; the token mask is empty.")
-    box: tuple[float, float, float, float] | None = Field(None, description="xyxy pixels in the stored frame.")
+    box: tuple[float, float, float, float] | None = Field(
+        None, description="xyxy pixels in the stored frame."
+    )
     score: float | None = None
     mask_height: int = Field(ge=0)
     mask_width: int = Field(ge=0)
     mask_rle: list[int] = Field(description="MaskRLE counts (empty list when there is no mask).")
-    token_mask: bytes = Field(description="ceil(grid_h*grid_w/8) bytes, LSB-first bit order (numpy 'little').")
+    token_mask: bytes = Field(
+        description="ceil(grid_h*grid_w/8) bytes, LSB-first bit order (numpy 'little')."
+    )
     token_offset: int = Field(ge=0)
     token_count: int = Field(ge=0)
 
@@ -127,7 +137,9 @@ class JournalEntry(_Model):
 
     event: Literal["started", "done"]
     episode_index: int = Field(ge=0)
-    files: dict[str, str] = Field(default_factory=dict, description="Store-relative path -> sha256 (done only).")
+    files: dict[str, str] = Field(
+        default_factory=dict, description="Store-relative path -> sha256 (done only)."
+    )
     frames: int = Field(0, ge=0)
     rows: int = Field(0, ge=0)
     tokens: int = Field(0, ge=0)

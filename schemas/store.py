@@ -119,8 +119,10 @@ class StoreWriter:
                 raise StoreError(f"{root} already holds a store; pass overwrite to replace it")
             diff = _manifest_diff(old, manifest)
             if diff:
-                raise StoreError(f"{path}: the existing store was made with other settings ({diff}); "
-                                 "use a new output folder or --overwrite")
+                raise StoreError(
+                    f"{path}: the existing store was made with other settings ({diff}); "
+                    "use a new output folder or --overwrite"
+                )
             manifest = old  # keep the original creation time: a resumed store is the same store
         else:
             atomic_write(path, manifest.to_json().encode())
@@ -155,8 +157,12 @@ class StoreWriter:
         for rel, data in blobs.items():
             atomic_write(self.root / rel, data)
         entry = JournalEntry(
-            event="done", episode_index=ep, files={rel: sha256_bytes(b) for rel, b in blobs.items()},
-            frames=subtasks.length, rows=table.num_rows, tokens=int(tokens.shape[0]),
+            event="done",
+            episode_index=ep,
+            files={rel: sha256_bytes(b) for rel, b in blobs.items()},
+            frames=subtasks.length,
+            rows=table.num_rows,
+            tokens=int(tokens.shape[0]),
         )
         self._append(entry)
         self._done.add(ep)
@@ -168,18 +174,26 @@ class StoreWriter:
         if len(rows) != len(row_tokens):
             raise StoreError(f"episode {ep}: {len(rows)} rows but {len(row_tokens)} token arrays")
         if len(rows) != subtasks.length * len(cams):
-            raise StoreError(f"episode {ep}: {len(rows)} rows, expected {subtasks.length} frames x {len(cams)} cameras")
+            raise StoreError(
+                f"episode {ep}: {len(rows)} rows, expected {subtasks.length} frames x {len(cams)} cameras"
+            )
         out, offset = [], 0
         for i, (row, tok) in enumerate(zip(rows, row_tokens, strict=True)):
             frame, cam = divmod(i, len(cams))
             where = f"episode {ep} frame {row.get('frame_index')} camera {row.get('camera')}"
             if row["episode_index"] != ep or row["frame_index"] != frame or row["camera"] != cams[cam]:
-                raise StoreError(f"{where}: rows must be in (frame, camera) order; expected frame {frame} {cams[cam]}")
+                raise StoreError(
+                    f"{where}: rows must be in (frame, camera) order; expected frame {frame} {cams[cam]}"
+                )
             count = codec.bitmap_popcount(row["token_mask"])
             if len(row["token_mask"]) != (n_tok + 7) // 8:
-                raise StoreError(f"{where}: token mask has {len(row['token_mask'])} bytes, grid needs {(n_tok + 7) // 8}")
+                raise StoreError(
+                    f"{where}: token mask has {len(row['token_mask'])} bytes, grid needs {(n_tok + 7) // 8}"
+                )
             if tok.shape != (count, dim):
-                raise StoreError(f"{where}: {tok.shape[0]}x{tok.shape[-1]} tokens for {count} object cells of width {dim}")
+                raise StoreError(
+                    f"{where}: {tok.shape[0]}x{tok.shape[-1]} tokens for {count} object cells of width {dim}"
+                )
             if not row["has_target"] and count:
                 raise StoreError(f"{where}: no target but {count} object tokens")
             out.append(dict(row, token_offset=offset, token_count=count))
@@ -245,7 +259,11 @@ class StoreReader:
             ep.append(np.full(t.num_rows // n_cam, e, np.int64))
             off.append(t.column("token_offset").to_numpy().reshape(-1, n_cam))
             cnt.append(t.column("token_count").to_numpy().reshape(-1, n_cam))
-            bits.append(np.frombuffer(b"".join(t.column("token_mask").to_pylist()), np.uint8).reshape(-1, n_cam, (self.n_tokens + 7) // 8))
+            bits.append(
+                np.frombuffer(b"".join(t.column("token_mask").to_pylist()), np.uint8).reshape(
+                    -1, n_cam, (self.n_tokens + 7) // 8
+                )
+            )
         nb = (self.n_tokens + 7) // 8
         self._index = np.concatenate(idx) if idx else np.zeros(0, np.int64)
         order = np.argsort(self._index, kind="stable")
@@ -281,11 +299,17 @@ class StoreReader:
     def rows_of(self, indices: Sequence[int] | np.ndarray) -> np.ndarray:
         indices = np.asarray(indices, dtype=np.int64)
         pos = np.searchsorted(self._index, indices)
-        ok = (pos < len(self._index)) & (self._index[np.minimum(pos, len(self._index) - 1)] == indices) if len(self._index) else np.zeros(len(indices), bool)
+        ok = (
+            (pos < len(self._index)) & (self._index[np.minimum(pos, len(self._index) - 1)] == indices)
+            if len(self._index)
+            else np.zeros(len(indices), bool)
+        )
         if not ok.all():
             missing = indices[~ok][:5].tolist()
-            raise KeyError(f"{self.root}: no cached targets for global frame index {missing} (not annotated, or the "
-                           "store belongs to another dataset)")
+            raise KeyError(
+                f"{self.root}: no cached targets for global frame index {missing} (not annotated, or the "
+                "store belongs to another dataset)"
+            )
         return pos
 
     def lookup(self, indices: Sequence[int] | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -318,7 +342,9 @@ class StoreReader:
         return tok.astype(np.float32)
 
     def subtasks(self, episode: int) -> EpisodeSubtasks:
-        return EpisodeSubtasks.model_validate_json((self.root / layout.episode_path("subtasks", episode)).read_text())
+        return EpisodeSubtasks.model_validate_json(
+            (self.root / layout.episode_path("subtasks", episode)).read_text()
+        )
 
     def rows(self, episode: int) -> pa.Table:
         return pq.read_table(self.root / layout.episode_path("frames", episode))

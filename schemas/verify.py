@@ -72,7 +72,9 @@ def verify_store(
         report.add(root / layout.JOURNAL, str(e))
         return report
     if truncated:
-        report.add(root / layout.JOURNAL, "last line cut off (a run was killed while journalling)", corrupt=False)
+        report.add(
+            root / layout.JOURNAL, "last line cut off (a run was killed while journalling)", corrupt=False
+        )
     done = done_episodes(entries)
     planned = set(manifest.episodes)
     report.episodes_planned, report.episodes_done = len(planned), len(done)
@@ -80,14 +82,24 @@ def verify_store(
         report.add(root / layout.JOURNAL, f"episode {e} is journalled done but not planned in the manifest")
     started = {e.episode_index for e in entries if e.event == "started"}
     for e in sorted(started - set(done)):
-        report.add(root / layout.episode_path("frames", e), f"episode {e} was started but not finished", corrupt=False)
+        report.add(
+            root / layout.episode_path("frames", e),
+            f"episode {e} was started but not finished",
+            corrupt=False,
+        )
     missing = sorted(planned - set(done) - started)
     if missing:
         head = ", ".join(map(str, missing[:10])) + (" ..." if len(missing) > 10 else "")
         report.add(root, f"{len(missing)} planned episode(s) not annotated yet: {head}", corrupt=False)
-    if manifest.source.dataset_root == layout.DATASET_DIR and not (root / layout.DATASET_DIR / "meta" / "info.json").is_file():
-        report.add(root / layout.DATASET_DIR, "the converted LeRobot dataset is missing (meta/info.json)",
-                   corrupt=not missing and not (started - set(done)))
+    if (
+        manifest.source.dataset_root == layout.DATASET_DIR
+        and not (root / layout.DATASET_DIR / "meta" / "info.json").is_file()
+    ):
+        report.add(
+            root / layout.DATASET_DIR,
+            "the converted LeRobot dataset is missing (meta/info.json)",
+            corrupt=not missing and not (started - set(done)),
+        )
     for n, e in enumerate(sorted(set(done) & planned)):
         _verify_episode(root, manifest, done[e], report, checksums)
         if progress:
@@ -110,7 +122,9 @@ def _verify_episode(root: Path, m: Manifest, entry: JournalEntry, report: Report
     if checksums:
         for kind, rel in expected.items():
             if rel in entry.files and sha256_file(paths[kind]) != entry.files[rel]:
-                report.add(paths[kind], f"episode {ep}: sha256 differs from the journal (file changed after writing)")
+                report.add(
+                    paths[kind], f"episode {ep}: sha256 differs from the journal (file changed after writing)"
+                )
                 return
     try:
         sub = EpisodeSubtasks.model_validate_json(paths["subtasks"].read_text())
@@ -118,8 +132,11 @@ def _verify_episode(root: Path, m: Manifest, entry: JournalEntry, report: Report
         report.add(paths["subtasks"], f"episode {ep}: invalid subtasks: {e}")
         return
     if sub.episode_index != ep or sub.length != entry.frames:
-        report.add(paths["subtasks"], f"episode {ep}: subtasks say episode {sub.episode_index}, length {sub.length}; "
-                   f"journal says {entry.frames} frames")
+        report.add(
+            paths["subtasks"],
+            f"episode {ep}: subtasks say episode {sub.episode_index}, length {sub.length}; "
+            f"journal says {entry.frames} frames",
+        )
     try:
         table = pq.read_table(paths["frames"])
     except Exception as e:  # noqa: BLE001 - any parquet failure is corruption of this file
@@ -140,19 +157,27 @@ def _verify_episode(root: Path, m: Manifest, entry: JournalEntry, report: Report
     spec = m.token_pack
     want_dtype = {"float16": "F16", "float32": "F32", "int8": "I8"}[spec.dtype]
     if tok_shape is None or len(tok_shape) != 2 or tok_shape[1] != m.teacher.dim or tok_dtype != want_dtype:
-        report.add(paths["tokens"], f"episode {ep}: tokens {tok_dtype} {tok_shape}, manifest wants {want_dtype} K x {m.teacher.dim}")
+        report.add(
+            paths["tokens"],
+            f"episode {ep}: tokens {tok_dtype} {tok_shape}, manifest wants {want_dtype} K x {m.teacher.dim}",
+        )
         return
     n_pack = tok_shape[0]
     if spec.per_token_scale and scale_shape != [n_pack]:
-        report.add(paths["tokens"], f"episode {ep}: int8 pack needs scales of shape [{n_pack}], has {scale_shape}")
+        report.add(
+            paths["tokens"], f"episode {ep}: int8 pack needs scales of shape [{n_pack}], has {scale_shape}"
+        )
     n_cam, n_tok = len(m.cameras), m.student_grid.tokens_per_camera
     cols = table.to_pydict()
     rows = table.num_rows
     report.rows += rows
     report.tokens += n_pack
     if rows != entry.rows or rows != sub.length * n_cam:
-        report.add(paths["frames"], f"episode {ep}: {rows} rows; journal says {entry.rows}, "
-                   f"{sub.length} frames x {n_cam} cameras make {sub.length * n_cam}")
+        report.add(
+            paths["frames"],
+            f"episode {ep}: {rows} rows; journal says {entry.rows}, "
+            f"{sub.length} frames x {n_cam} cameras make {sub.length * n_cam}",
+        )
         return
     if n_pack != entry.tokens:
         report.add(paths["tokens"], f"episode {ep}: pack holds {n_pack} tokens, journal says {entry.tokens}")
@@ -162,7 +187,11 @@ def _verify_episode(root: Path, m: Manifest, entry: JournalEntry, report: Report
     for i in range(rows):
         frame, cam = divmod(i, n_cam)
         where = f"episode {ep} frame {cols['frame_index'][i]} camera {cols['camera'][i]} (row {i})"
-        if cols["episode_index"][i] != ep or cols["frame_index"][i] != frame or cols["camera"][i] != m.cameras[cam]:
+        if (
+            cols["episode_index"][i] != ep
+            or cols["frame_index"][i] != frame
+            or cols["camera"][i] != m.cameras[cam]
+        ):
             report.add(paths["frames"], f"{where}: out of (frame, camera) order")
             return
         if cols["index"][i] != first_index + frame:
@@ -170,29 +199,44 @@ def _verify_episode(root: Path, m: Manifest, entry: JournalEntry, report: Report
             return
         bits = cols["token_mask"][i]
         if len(bits) != (n_tok + 7) // 8:
-            report.add(paths["frames"], f"{where}: token mask of {len(bits)} bytes, grid needs {(n_tok + 7) // 8}")
+            report.add(
+                paths["frames"], f"{where}: token mask of {len(bits)} bytes, grid needs {(n_tok + 7) // 8}"
+            )
             return
         if codec.bitmap_popcount(bits) != counts[i]:
-            report.add(paths["frames"], f"{where}: token_count {counts[i]} but the bitmap has "
-                       f"{codec.bitmap_popcount(bits)} object tokens")
+            report.add(
+                paths["frames"],
+                f"{where}: token_count {counts[i]} but the bitmap has "
+                f"{codec.bitmap_popcount(bits)} object tokens",
+            )
             return
         if offsets[i] < 0 or offsets[i] + counts[i] > n_pack:
-            report.add(paths["frames"], f"{where}: tokens [{offsets[i]}, {offsets[i] + counts[i]}) out of range of "
-                       f"the pack's {n_pack}")
+            report.add(
+                paths["frames"],
+                f"{where}: tokens [{offsets[i]}, {offsets[i] + counts[i]}) out of range of "
+                f"the pack's {n_pack}",
+            )
             return
         if i and offsets[i] != offsets[i - 1] + counts[i - 1]:
-            report.add(paths["frames"], f"{where}: token_offset {offsets[i]} does not follow the previous row")
+            report.add(
+                paths["frames"], f"{where}: token_offset {offsets[i]} does not follow the previous row"
+            )
             return
         if not cols["has_target"][i] and counts[i]:
             report.add(paths["frames"], f"{where}: has no target but {counts[i]} object tokens")
             return
         s = cols["subtask_index"][i]
         if not 0 <= s < len(sub.subtasks) or sub.subtask_of_frame(frame) != s:
-            report.add(paths["frames"], f"{where}: subtask_index {s} disagrees with the episode's subtask spans")
+            report.add(
+                paths["frames"], f"{where}: subtask_index {s} disagrees with the episode's subtask spans"
+            )
             return
         h, w, rle = cols["mask_height"][i], cols["mask_width"][i], cols["mask_rle"][i]
         if rle and sum(rle) != h * w:
             report.add(paths["frames"], f"{where}: mask RLE covers {sum(rle)} pixels, mask is {h}x{w}")
             return
     if rows and offsets[-1] + counts[-1] != n_pack:
-        report.add(paths["tokens"], f"episode {ep}: rows cover {offsets[-1] + counts[-1]} tokens, pack holds {n_pack}")
+        report.add(
+            paths["tokens"],
+            f"episode {ep}: rows cover {offsets[-1] + counts[-1]} tokens, pack holds {n_pack}",
+        )

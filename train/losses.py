@@ -33,7 +33,9 @@ def masked_normalized_mse(
     if target.dim() == pred.dim():
         target = target[mask]
     if target.shape != picked.shape:
-        raise ValueError(f"{target.shape[0]} targets for {picked.shape[0]} object tokens (dims {target.shape[-1]} vs {picked.shape[-1]})")
+        raise ValueError(
+            f"{target.shape[0]} targets for {picked.shape[0]} object tokens (dims {target.shape[-1]} vs {picked.shape[-1]})"
+        )
     if picked.shape[0] == 0:
         return pred.sum() * 0.0
     diff = F.normalize(picked.float(), dim=-1) - F.normalize(target.float(), dim=-1)

@@ -80,7 +80,11 @@ def test_path_templates_round_trip(episode, kind):
 
 
 def test_path_template_rejects_foreign_names():
-    for bad in ["frames/chunk-001/episode_000002.parquet", "frames/episode_000002.parquet", "other/chunk-000/x.json"]:
+    for bad in [
+        "frames/chunk-001/episode_000002.parquet",
+        "frames/episode_000002.parquet",
+        "other/chunk-000/x.json",
+    ]:
         try:
             layout.parse_episode_path(bad)
         except ValueError:

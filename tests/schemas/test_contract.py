@@ -7,23 +7,32 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from sam3d_cli import app
 from schemas import codec
 from schemas.manifest import Manifest, SourceRef, StepRecord, StudentGrid, TeacherSpec, config_hash
 from schemas.records import EpisodeSubtasks, Subtask
 from schemas.store import StoreError, StoreReader, StoreWriter
-from sam3d_cli import app
 
 
 def _manifest(**kw) -> Manifest:
     base = dict(
         package_version="0.1.0",
-        source=SourceRef(kind="lerobot", path="/data/libero", fingerprint="ab" * 32, dataset_root="/data/libero"),
+        source=SourceRef(
+            kind="lerobot", path="/data/libero", fingerprint="ab" * 32, dataset_root="/data/libero"
+        ),
         fps=10,
         episodes=[0, 1],
         cameras=["observation.images.image", "observation.images.wrist_image"],
         teacher=TeacherSpec(name="sam3d-dinov2-vitl14-reg4", weights_sha256="cd" * 32, block=24, dim=8),
-        steps=[StepRecord(name="detect", version="1", config={"threshold": 0.35}, config_hash=config_hash({"threshold": 0.35}),
-                          model_ids=["IDEA-Research/grounding-dino-base"])],
+        steps=[
+            StepRecord(
+                name="detect",
+                version="1",
+                config={"threshold": 0.35},
+                config_hash=config_hash({"threshold": 0.35}),
+                model_ids=["IDEA-Research/grounding-dino-base"],
+            )
+        ],
     )
     base.update(kw)
     return Manifest(**base)
@@ -33,8 +42,10 @@ def test_exported_schema_validates_a_sample_manifest(tmp_path):
     result = CliRunner().invoke(app, ["schema", "export", str(tmp_path)])
     assert result.exit_code == 0, result.output
     names = sorted(p.name for p in tmp_path.iterdir())
-    assert names == sorted(f"{n}.schema.json" for n in
-                           ["manifest", "episode_subtasks", "frame_row", "journal_entry", "subtask_spec"])
+    assert names == sorted(
+        f"{n}.schema.json"
+        for n in ["manifest", "episode_subtasks", "frame_row", "journal_entry", "subtask_spec"]
+    )
     schema = json.loads((tmp_path / "manifest.schema.json").read_text())
     sample = json.loads(_manifest().to_json())
     jsonschema.validate(sample, schema)
@@ -57,13 +68,23 @@ def test_manifest_rejects_inconsistent_fields():
 
 
 def test_subtasks_must_tile_the_episode():
-    sub = [Subtask(text="pick up the bowl", target="bowl", start_frame=0, end_frame=4),
-           Subtask(text="put it on the plate", target="bowl", destination="plate", start_frame=5, end_frame=9)]
-    ep = EpisodeSubtasks(episode_index=0, instruction="x", length=10, subtasks=sub, backend="rules", assignment="proportional")
+    sub = [
+        Subtask(text="pick up the bowl", target="bowl", start_frame=0, end_frame=4),
+        Subtask(text="put it on the plate", target="bowl", destination="plate", start_frame=5, end_frame=9),
+    ]
+    ep = EpisodeSubtasks(
+        episode_index=0, instruction="x", length=10, subtasks=sub, backend="rules", assignment="proportional"
+    )
     assert [ep.subtask_of_frame(t) for t in (0, 4, 5, 9)] == [0, 0, 1, 1]
     with pytest.raises(ValueError, match="starts at frame"):
-        EpisodeSubtasks(episode_index=0, instruction="x", length=10, subtasks=sub[1:], backend="rules",
-                        assignment="proportional")
+        EpisodeSubtasks(
+            episode_index=0,
+            instruction="x",
+            length=10,
+            subtasks=sub[1:],
+            backend="rules",
+            assignment="proportional",
+        )
 
 
 def _rows(ep, n_frames, cams, rng, n_tok=256):
@@ -71,17 +92,43 @@ def _rows(ep, n_frames, cams, rng, n_tok=256):
     for t in range(n_frames):
         for cam in cams:
             tm = rng.random(n_tok) < 0.1
-            rows.append(dict(episode_index=ep, frame_index=t, index=100 * ep + t, camera=cam, subtask_index=0,
-                             has_target=bool(tm.any()), box=None, score=None, mask_height=0, mask_width=0,
-                             mask_rle=[], token_mask=codec.bitmap_pack(tm)))
+            rows.append(
+                dict(
+                    episode_index=ep,
+                    frame_index=t,
+                    index=100 * ep + t,
+                    camera=cam,
+                    subtask_index=0,
+                    has_target=bool(tm.any()),
+                    box=None,
+                    score=None,
+                    mask_height=0,
+                    mask_width=0,
+                    mask_rle=[],
+                    token_mask=codec.bitmap_pack(tm),
+                )
+            )
             toks.append(rng.normal(size=(int(tm.sum()), 8)).astype(np.float32))
     return rows, toks
 
 
 def _subtasks(ep, n):
-    return EpisodeSubtasks(episode_index=ep, instruction="put the bowl on the plate", length=n, backend="rules",
-                           assignment="single", subtasks=[Subtask(text="put the bowl on the plate", target="bowl",
-                                                                  destination="plate", start_frame=0, end_frame=n - 1)])
+    return EpisodeSubtasks(
+        episode_index=ep,
+        instruction="put the bowl on the plate",
+        length=n,
+        backend="rules",
+        assignment="single",
+        subtasks=[
+            Subtask(
+                text="put the bowl on the plate",
+                target="bowl",
+                destination="plate",
+                start_frame=0,
+                end_frame=n - 1,
+            )
+        ],
+    )
 
 
 @pytest.mark.parametrize("dtype", ["float32", "float16", "int8"])
@@ -132,7 +179,9 @@ def test_writer_refuses_bad_episodes_and_other_settings(tmp_path):
     writer.write_episode(_subtasks(0, 3), rows, toks)
     assert StoreWriter.create(tmp_path, m).done == {0}  # resuming with the same settings continues
     with pytest.raises(StoreError, match="teacher differs"):
-        StoreWriter.create(tmp_path, _manifest(teacher=TeacherSpec(name="dinov2", weights_sha256="0" * 64, block=24, dim=8)))
+        StoreWriter.create(
+            tmp_path, _manifest(teacher=TeacherSpec(name="dinov2", weights_sha256="0" * 64, block=24, dim=8))
+        )
 
 
 def test_every_command_explains_every_option():

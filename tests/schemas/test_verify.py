@@ -146,9 +146,13 @@ def test_bad_checksum_is_corrupt(store):
 
 
 def test_cli_exit_codes_and_messages(store):
-    ok = subprocess.run([sys.executable, "-m", "sam3d_cli", "verify", str(store)], capture_output=True, text=True)
+    ok = subprocess.run(
+        [sys.executable, "-m", "sam3d_cli", "verify", str(store)], capture_output=True, text=True
+    )
     assert ok.returncode == 0 and "complete" in ok.stdout
     (store / layout.episode_path("subtasks", 0)).unlink()
-    bad = subprocess.run([sys.executable, "-m", "sam3d_cli", "verify", str(store)], capture_output=True, text=True)
+    bad = subprocess.run(
+        [sys.executable, "-m", "sam3d_cli", "verify", str(store)], capture_output=True, text=True
+    )
     assert bad.returncode == 1
     assert "episode_000000.json" in bad.stderr and "missing" in bad.stderr
