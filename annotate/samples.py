@@ -222,6 +222,7 @@ def write_lerobot_dataset(
         features=lerobot_features(episodes[0], use_videos),
         root=root,
         robot_type="synthetic",
+        video_backend="pyav",
         use_videos=use_videos,
     )
     for ep in episodes:
