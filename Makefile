@@ -23,10 +23,10 @@ $(STAMP): pyproject.toml constraints.txt
 	@test -n "$(PYTHON312)" || { echo "error: no Python 3.12 found (PATH or pyenv). Install one, or pass PYTHON312=/path/to/python3.12" >&2; exit 1; }
 	@test -x $(PY) || { echo "creating $(VENV) with $(PYTHON312)"; "$(PYTHON312)" -m venv $(VENV); }
 	$(PY) -m pip install -q --upgrade pip setuptools wheel
-	$(PY) -m pip install -q -c constraints.txt -e '.[dev]'
+	$(PY) -m pip install -q -c constraints.txt -e '.[dev,libero]'
 	@rm -f $(VENV)/.sam3d-installed-*; touch $@
 
-install: $(STAMP)  ## make the venv (Python 3.12) and install the package editable with the dev extra
+install: $(STAMP)  ## make the venv (Python 3.12) and install the package editable with the dev and libero extras
 
 test: install  ## run the test suite (slow/gpu tiers skipped with a reason)
 	$(PY) -m pytest -q $(PYTEST_ARGS)
