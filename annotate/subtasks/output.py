@@ -1,0 +1,101 @@
+"""LLM answers are untrusted data: parsed as JSON (never evaluated), checked against a JSON Schema and
+against limits, and normalised into `SubtaskSpec`s. Anything else is a `SubtaskOutputError` naming why."""
+
+from __future__ import annotations
+
+import json
+import re
+from typing import Any
+
+import jsonschema
+
+from annotate.subtasks.rules import clean_phrase
+from schemas.records import SubtaskSpec
+
+DEFAULT_MAX_SUBTASKS = 8
+MAX_TEXT_CHARS = 300
+MAX_PHRASE_CHARS = 80
+
+
+def subtasks_json_schema(max_subtasks: int = DEFAULT_MAX_SUBTASKS) -> dict[str, Any]:
+    """The JSON Schema of an answer, as sent to the endpoint (OpenAI `response_format` strict mode: every
+    property required, no additional properties; `destination` may be null)."""
+    return {
+        "type": "object",
+        "properties": {
+            "subtasks": {
+                "type": "array",
+                "minItems": 1,
+                "maxItems": max_subtasks,
+                "items": {
+                    "type": "object",
+                    "properties": {
+                        "text": {"type": "string", "minLength": 1, "maxLength": MAX_TEXT_CHARS},
+                        "target": {"type": "string", "minLength": 1, "maxLength": MAX_PHRASE_CHARS},
+                        "destination": {"type": ["string", "null"], "maxLength": MAX_PHRASE_CHARS},
+                    },
+                    "required": ["text", "target", "destination"],
+                    "additionalProperties": False,
+                },
+            }
+        },
+        "required": ["subtasks"],
+        "additionalProperties": False,
+    }
+
+
+class SubtaskOutputError(ValueError):
+    """An answer that is not a valid decomposition (the reason is the message)."""
+
+
+_FENCE = re.compile(r"^```[a-zA-Z]*\s*(.*?)\s*```$", re.S)
+
+
+def _extract_json(text: str) -> Any:
+    text = text.strip()
+    fence = _FENCE.match(text)
+    if fence:  # models often wrap JSON in a code fence despite being told not to
+        text = fence.group(1)
+    start = text.find("{")
+    if start < 0:
+        raise SubtaskOutputError(f"no JSON object in the answer: {_preview(text)}")
+    try:
+        # raw_decode: the first complete JSON value; trailing prose after it is ignored.
+        value, _ = json.JSONDecoder().raw_decode(text, start)
+    except json.JSONDecodeError as e:
+        raise SubtaskOutputError(f"invalid JSON ({e.msg} at char {e.pos}): {_preview(text)}") from None
+    return value
+
+
+def _preview(text: str, n: int = 120) -> str:
+    text = text.replace("\n", " ")
+    return repr(text if len(text) <= n else text[:n] + "...")
+
+
+def parse_subtasks(text: str, max_subtasks: int = DEFAULT_MAX_SUBTASKS) -> list[SubtaskSpec]:
+    """Validate an LLM answer and return its subtasks (targets/destinations normalised like the rules')."""
+    value = _extract_json(text)
+    validator = jsonschema.Draft202012Validator(subtasks_json_schema(max_subtasks))
+    errors = sorted(validator.iter_errors(value), key=lambda e: list(e.absolute_path))
+    if errors:
+        e = errors[0]
+        where = "/".join(str(p) for p in e.absolute_path) or "(root)"
+        if isinstance(value, dict) and isinstance(value.get("subtasks"), list):
+            n = len(value["subtasks"])
+            if n > max_subtasks:
+                raise SubtaskOutputError(f"{n} subtasks, more than the limit of {max_subtasks}")
+        raise SubtaskOutputError(f"answer does not match the schema at {where}: {e.message}")
+    specs = []
+    for i, item in enumerate(value["subtasks"]):
+        target = clean_phrase(item["target"].lower())
+        if not target:
+            raise SubtaskOutputError(f"subtask {i}: no target (got {item['target']!r})")
+        dest = item["destination"]
+        dest = clean_phrase(dest.lower()) if isinstance(dest, str) else None
+        if dest in {"", "null", "none", "n/a", "-"}:
+            dest = None
+        text_i = " ".join(item["text"].split())
+        if not text_i:
+            raise SubtaskOutputError(f"subtask {i}: empty text")
+        specs.append(SubtaskSpec(text=text_i, target=target, destination=dest))
+    return specs

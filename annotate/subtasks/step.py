@@ -1,0 +1,178 @@
+"""The subtasks annotation step: an episode in, its `EpisodeSubtasks` record out."""
+
+from __future__ import annotations
+
+import dataclasses
+import threading
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any, ClassVar, Protocol
+
+import numpy as np
+
+from annotate.subtasks.decompose import Decomposer, Decomposition, RuleDecomposer
+from annotate.subtasks.temporal import Assignment, AssignmentConfig, assign_frames, tile_spans, to_subtasks
+from schemas.records import EpisodeSubtasks, Subtask
+
+
+class SpanLike(Protocol):
+    start: int  # first frame, inclusive
+    end: int  # last frame, inclusive
+    text: str
+
+
+class SubtaskEpisode(Protocol):
+    """What the step reads of an episode (`annotate.sources.Episode` has all of it)."""
+
+    episode_index: int
+    instruction: str
+    state: np.ndarray  # (T, S)
+    action: np.ndarray  # (T, A)
+
+    @property
+    def length(self) -> int: ...
+
+
+@dataclass(frozen=True)
+class EpisodeInput:
+    """A minimal `SubtaskEpisode` for callers that hold bare arrays (tests, the LeRobot reader)."""
+
+    episode_index: int
+    instruction: str
+    state: np.ndarray | None
+    action: np.ndarray | None
+    length: int
+    spans: tuple[Any, ...] = ()
+    state_names: tuple[str, ...] | None = None
+    action_names: tuple[str, ...] | None = None
+
+
+def gripper_index(names: Sequence[str] | None, default: int = -1) -> int:
+    """The dimension whose name mentions the gripper ("gripper", "grip", "gripper_position"), else `default`."""
+    for i, n in enumerate(names or ()):
+        if "grip" in str(n).lower():
+            return i
+    return default
+
+
+def _gripper_channel(
+    arr: np.ndarray | None, names: Sequence[str] | None, config: AssignmentConfig
+) -> np.ndarray | None:
+    if arr is None:
+        return None
+    a = np.asarray(arr)
+    if a.ndim == 1:
+        return a
+    if a.ndim != 2 or a.shape[1] == 0:
+        return None
+    idx = config.gripper_index if config.gripper_index is not None else gripper_index(names)
+    return a[:, idx]
+
+
+@dataclass(frozen=True)
+class SubtaskStep:
+    """Decompose the episode's instruction, then assign every frame to a subtask.
+
+    Dataset spans (>= 2 of them: CALVIN windows, LeRobot 0.6 subtask rows) take precedence: each span's own
+    text is decomposed and the span's frames go to its subtasks. Decompositions are memoised per instruction.
+    """
+
+    name: ClassVar[str] = "subtasks"
+    version: ClassVar[str] = "1"
+    decomposer: Decomposer = field(default_factory=RuleDecomposer)
+    assignment: AssignmentConfig = field(default_factory=AssignmentConfig)
+    _memo: dict[str, Decomposition] = field(default_factory=dict, init=False, repr=False, compare=False)
+    _lock: threading.Lock = field(default_factory=threading.Lock, init=False, repr=False, compare=False)
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {k: v for k, v in self.__dict__.items() if k not in ("_memo", "_lock")}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        for k, v in state.items():
+            object.__setattr__(self, k, v)
+        object.__setattr__(self, "_memo", {})
+        object.__setattr__(self, "_lock", threading.Lock())
+
+    def config(self) -> dict[str, Any]:
+        """The step's settings, as recorded in the manifest's StepRecord."""
+        return {"decomposer": self.decomposer.describe(), "assignment": dataclasses.asdict(self.assignment)}
+
+    def decompose(self, instruction: str) -> Decomposition:
+        key = instruction.strip()
+        with self._lock:
+            hit = self._memo.get(key)
+        if hit is None:
+            hit = self.decomposer.decompose(key)
+            with self._lock:
+                self._memo[key] = hit
+        return hit
+
+    def run(self, episode: SubtaskEpisode) -> EpisodeSubtasks:
+        length = int(episode.length)
+        if length < 1:
+            raise ValueError(f"episode {episode.episode_index} has no frames")
+        cfg = self.assignment
+        state = _gripper_channel(getattr(episode, "state", None), getattr(episode, "state_names", None), cfg)
+        action = _gripper_channel(
+            getattr(episode, "action", None), getattr(episode, "action_names", None), cfg
+        )
+        spans = [s for s in (getattr(episode, "spans", None) or ()) if getattr(s, "text", "").strip()]
+        if len(spans) >= 2:
+            return self._from_spans(episode, spans, state, action)
+        d = self.decompose(episode.instruction)
+        specs = list(d.subtasks)
+        notes = [d.note] if d.note else []
+        if len(specs) > length:
+            notes.append(f"{len(specs)} subtasks for {length} frames: kept the first {length}")
+            specs = specs[:length]
+        a = assign_frames(len(specs), length, state=state, action=action, config=cfg)
+        if a.note:
+            notes.append(a.note)
+        return EpisodeSubtasks(
+            episode_index=episode.episode_index,
+            instruction=episode.instruction,
+            length=length,
+            subtasks=to_subtasks(specs, a),
+            backend=d.backend,
+            assignment=a.method,
+            note="; ".join(notes) or None,
+        )
+
+    def _from_spans(self, episode: SubtaskEpisode, spans: list, state, action) -> EpisodeSubtasks:
+        length = int(episode.length)
+        ordered = sorted(spans, key=lambda s: int(s.start))
+        tiled = tile_spans([(int(s.start), int(s.end)) for s in ordered], length)
+        # tile_spans merges spans that start on the same frame; keep the first text of each start.
+        texts: dict[int, str] = {}
+        for i, s in enumerate(ordered):
+            texts.setdefault(0 if i == 0 else min(max(0, int(s.start)), length - 1), s.text)
+        subtasks: list[Subtask] = []
+        backends, notes = [], []
+        for start, end in tiled:
+            d = self.decompose(texts[start])
+            backends.append(d.backend)
+            if d.note:
+                notes.append(d.note)
+            n = min(len(d.subtasks), end - start + 1)
+            sl = slice(start, end + 1)
+            inner = assign_frames(
+                n,
+                end - start + 1,
+                state=None if state is None else state[sl],
+                action=None if action is None else action[sl],
+                config=self.assignment,
+            )
+            if inner.note and n > 1:
+                notes.append(f"span {start}-{end}: {inner.note}")
+            shifted = Assignment(tuple((a + start, b + start) for a, b in inner.spans), inner.method)
+            subtasks.extend(to_subtasks(list(d.subtasks)[:n], shifted))
+        backend = next((b for b in backends if b.endswith("+rules-fallback")), backends[0])
+        return EpisodeSubtasks(
+            episode_index=episode.episode_index,
+            instruction=episode.instruction,
+            length=length,
+            subtasks=subtasks,
+            backend=backend,
+            assignment="dataset_spans",
+            note="; ".join(notes) or None,
+        )
