@@ -17,6 +17,7 @@ from typer.core import TyperGroup
 COMMANDS: dict[str, tuple[str, str, str]] = {
     "schema": ("schemas.cli", "schema_app", "Export the store contract as JSON Schema."),
     "verify": ("schemas.cli", "verify_app", "Check a feature store against the contract (exit 0/3/1)."),
+    "subtasks": ("annotate.subtasks.cli", "subtasks_app", "Split an instruction into subtasks with targets."),
 }
 
 
