@@ -1,0 +1,262 @@
+"""`sam3d eval libero|calvin` and `sam3d probe`. Imports stay light here; the work happens in `run` functions.
+
+Exit codes: 0 done; 1 bad input (checkpoint, store, option values; the message names what); 4 the simulator
+the command needs is not installed (the message says how to install it).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+EXIT_BAD_INPUT = 1
+EXIT_UNAVAILABLE = 4
+
+eval_app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    help="Evaluate a trained policy in simulation (LIBERO, CALVIN) under the paper's protocols.",
+)
+
+
+@eval_app.callback()
+def _eval_group() -> None:
+    """Evaluate a trained policy in simulation (LIBERO, CALVIN) under the paper's protocols."""
+
+
+SUITE_CHOICES = ["spatial", "object", "goal", "10", "all"]
+
+
+def _fail(msg: str, code: int) -> typer.Exit:
+    typer.secho(f"error: {msg}", err=True, fg=typer.colors.RED)
+    return typer.Exit(code)
+
+
+def _int_list(text: str | None, what: str) -> tuple[int, ...] | None:
+    if text is None:
+        return None
+    try:
+        return tuple(int(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise _fail(
+            f"{what} must be a comma-separated list of integers, got {text!r}", EXIT_BAD_INPUT
+        ) from None
+
+
+@eval_app.command("libero")
+def libero_cmd(
+    policy: Path = typer.Option(
+        ...,
+        "--policy",
+        help="Policy checkpoint folder (`sam3d train`/`sam3d export` output, "
+        "or any lerobot pi0 checkpoint with its processors).",
+    ),
+    suite: str = typer.Option(
+        "all", "--suite", help="LIBERO suite: spatial, object, goal, 10 (LIBERO-Long) or all."
+    ),
+    trials: int = typer.Option(
+        50,
+        "--trials",
+        min=1,
+        max=50,
+        help="Trials per task (trial i starts from fixed initial state i); 50 is the protocol.",
+    ),
+    out: Path = typer.Option(
+        Path("eval_libero"),
+        "--out",
+        help="Output folder: results.json, table.md, episodes.jsonl (resumable), videos/.",
+    ),
+    tasks: str | None = typer.Option(
+        None, "--tasks", help="Only these task ids of each suite, e.g. 0,1 (a quick run; not the protocol)."
+    ),
+    max_steps: int | None = typer.Option(
+        None,
+        "--max-steps",
+        min=1,
+        help="Cap on policy steps per episode (a quick run; default openpi's 220/280/300/520).",
+    ),
+    videos: int = typer.Option(
+        3, "--videos", min=0, help="Rollout videos per suite (first trial of the first N tasks)."
+    ),
+    device: str = typer.Option(
+        "auto", "--device", help="Torch device for the policy: auto, cpu, cuda, cuda:1 ..."
+    ),
+    label: str = typer.Option("ours (this run)", "--label", help="Row label for this policy in table.md."),
+) -> None:
+    """Roll out a policy in LIBERO under openpi's protocol.
+
+    50 fixed initial states x 10 tasks per suite, replan every 5 steps, 10 wait steps, 224 px input. Writes
+    per-task success (results.json), the paper's Table 1 with our row beside it (table.md) and a few videos.
+    """
+    from train.eval import libero_env as le
+
+    if suite not in SUITE_CHOICES:
+        raise _fail(f"--suite {suite!r}: choose one of {', '.join(SUITE_CHOICES)}", EXIT_BAD_INPUT)
+    suites = tuple(le.SUITES.values()) if suite == "all" else (le.SUITES[suite],)
+    try:
+        le.prepare_libero()
+        from train.eval.libero import LiberoEvalConfig, run
+        from train.eval.policy import CheckpointError
+
+        cfg = LiberoEvalConfig(
+            policy=policy,
+            out=out,
+            suites=suites,
+            trials=trials,
+            tasks=_int_list(tasks, "--tasks"),
+            max_steps=max_steps,
+            videos=videos,
+            device=device,
+            label=label,
+        )
+        results = run(cfg)
+    except le.LiberoUnavailable as e:
+        raise _fail(str(e), EXIT_UNAVAILABLE) from None
+    except (CheckpointError, ValueError, FileNotFoundError) as e:
+        raise _fail(str(e), EXIT_BAD_INPUT) from None
+    rates = {k: f"{100 * v['success_rate']:.1f}%" for k, v in results["suites"].items()}
+    typer.echo(f"success {rates}; wrote {out / 'results.json'} and {out / 'table.md'}")
+
+
+@eval_app.command("calvin")
+def calvin_cmd(
+    policy: Path = typer.Option(
+        ..., "--policy", help="Policy checkpoint folder trained on CALVIN ABC (lerobot format)."
+    ),
+    dataset: Path = typer.Option(
+        ..., "--dataset", help="CALVIN task_ABC_D folder (its validation/ holds the env D scene config)."
+    ),
+    out: Path = typer.Option(
+        Path("eval_calvin"), "--out", help="Output folder: results.json, table.md, chains.jsonl."
+    ),
+    chains: int = typer.Option(
+        1000,
+        "--chains",
+        min=1,
+        max=1000,
+        help="Evaluation chains (the official 1000; the first 500 are the paper's comparison).",
+    ),
+    ep_len: int = typer.Option(
+        360, "--ep-len", min=1, help="Env steps allowed per subtask (the protocol's 360)."
+    ),
+    replan: int = typer.Option(5, "--replan", min=1, help="Actions executed from each predicted chunk."),
+    device: str = typer.Option("auto", "--device", help="Torch device for the policy."),
+    label: str = typer.Option("ours (this run)", "--label", help="Row label in table.md."),
+) -> None:
+    """CALVIN ABC->D under the official protocol (needs calvin_env).
+
+    1000 chains of 5 language subtasks in env D (CALVIN's own sequences), 360 steps per subtask, a chain
+    stopping at its first failure; success at 1..5 and average length, over all chains and the first 500.
+    """
+    from train.eval import calvin
+
+    try:
+        calvin.require_calvin()
+        from train.eval.policy import CheckpointError
+
+        results = calvin.run(
+            calvin.CalvinEvalConfig(
+                policy=policy,
+                dataset=dataset,
+                out=out,
+                chains=chains,
+                ep_len=ep_len,
+                replan=replan,
+                device=device,
+                label=label,
+            )
+        )
+    except calvin.CalvinUnavailable as e:
+        raise _fail(str(e), EXIT_UNAVAILABLE) from None
+    except (CheckpointError, ValueError, FileNotFoundError) as e:
+        raise _fail(str(e), EXIT_BAD_INPUT) from None
+    typer.echo(
+        f"average length {results['first_500']['average_length']:.2f} (first 500), "
+        f"{results['all']['average_length']:.2f} (all {results['all']['chains']}); wrote {out / 'table.md'}"
+    )
+
+
+probe_app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    help="Frozen-representation probe: how recoverable the 3-D targets are from layer-m features.",
+)
+
+
+@probe_app.command()
+def probe_cmd(
+    policy: list[str] = typer.Option(
+        ...,
+        "--policy",
+        help="Checkpoint folder, optionally NAME=PATH; repeat to compare "
+        "(e.g. --policy baseline=runs/pi0 --policy aligned=runs/ours).",
+    ),
+    cache: Path = typer.Option(
+        ...,
+        "--cache",
+        help="Feature store (`sam3d annotate` output) with the targets; its "
+        "manifest names the LeRobot dataset the frames come from.",
+    ),
+    out: Path = typer.Option(
+        Path("probe_out"), "--out", help="Output folder: probe.json, probe.md, probe.png."
+    ),
+    dataset: Path | None = typer.Option(
+        None, "--dataset", help="LeRobot dataset root, if not where the store's manifest says."
+    ),
+    layer: int | None = typer.Option(
+        None,
+        "--layer",
+        min=1,
+        help="Gemma layer m (1-based) whose image tokens are "
+        "probed; default the aligned policy's align_layer.",
+    ),
+    holdout: float = typer.Option(
+        0.25,
+        "--holdout",
+        min=0.0,
+        max=0.9,
+        help="Fraction of episodes held out (at least one); the probe loss is reported on them.",
+    ),
+    steps: int = typer.Option(400, "--steps", min=1, help="Probe optimiser steps."),
+    hidden: int = typer.Option(1024, "--hidden", min=1, help="Hidden width of the 2-layer probe MLP."),
+    max_frames: int = typer.Option(
+        2000, "--max-frames", min=1, help="Frames sampled per split for features (memory)."
+    ),
+    seed: int = typer.Option(0, "--seed", help="Seed of the split, sampling and probe initialisation."),
+    device: str = typer.Option("auto", "--device", help="Torch device."),
+) -> None:
+    """Probe how recoverable the cached 3-D targets are from a frozen policy's layer-m image tokens.
+
+    The whole VLA is frozen; only a 2-layer MLP is trained, with the alignment's masked normalised MSE, and
+    its loss is reported on held-out episodes. Several --policy give a comparison table and plot.
+    """
+    from train import probe
+    from train.eval.policy import CheckpointError
+
+    named = []
+    for i, item in enumerate(policy):
+        name, sep, path = item.partition("=")
+        named.append((name, Path(path)) if sep else (Path(item).name or f"policy{i}", Path(item)))
+    if len({n for n, _ in named}) != len(named):
+        raise _fail(f"policy names must differ: {[n for n, _ in named]} (use NAME=PATH)", EXIT_BAD_INPUT)
+    cfg = probe.ProbeConfig(
+        policies=tuple(named),
+        cache=cache,
+        out=out,
+        dataset=dataset,
+        layer=layer,
+        holdout=holdout,
+        steps=steps,
+        hidden=hidden,
+        max_frames=max_frames,
+        seed=seed,
+        device=device,
+    )
+    try:
+        results = probe.run(cfg)
+    except (CheckpointError, probe.ProbeError, ValueError, FileNotFoundError, KeyError) as e:
+        raise _fail(str(e), EXIT_BAD_INPUT) from None
+    for r in results["policies"]:
+        typer.echo(f"{r['name']}: held-out probe loss {r['heldout_loss']:.4f} (train {r['train_loss']:.4f})")
+    typer.echo(f"wrote {out / 'probe.md'}, {out / 'probe.png'}")

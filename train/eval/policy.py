@@ -1,0 +1,152 @@
+"""A trained checkpoint as an evaluation policy: lerobot's policy class and its saved pre/post-processors.
+
+A checkpoint is a lerobot policy folder (`config.json`, `model.safetensors`, `policy_preprocessor.json`,
+`policy_postprocessor.json` and their state files), as `sam3d train`/`sam3d export` and `lerobot-train` write
+it. Loading is strict: a missing or extra weight is an error, never a silently random model (lerobot's
+`from_pretrained` only warns).
+"""
+
+from __future__ import annotations
+
+import importlib
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+class CheckpointError(ValueError):
+    """The checkpoint folder is missing, incomplete, or its weights do not match its config."""
+
+
+# Plugin policies that lerobot does not know by itself: importing the module registers the config type.
+PLUGIN_POLICIES = {"pi0_align": "train.policy"}
+
+
+def _register_plugin(policy_type: str) -> None:
+    module = PLUGIN_POLICIES.get(policy_type)
+    if module is not None:
+        importlib.import_module(module)
+
+
+def resolve_device(device: str) -> str:
+    import torch
+
+    if device == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise CheckpointError(f"--device {device}: no CUDA GPU is visible")
+    return device
+
+
+def checkpoint_dir(path: str | Path) -> Path:
+    """Accept a policy folder, or a training run / checkpoint folder holding one (`pretrained_model/`)."""
+    p = Path(path)
+    for cand in (p, p / "pretrained_model", p / "checkpoints" / "last" / "pretrained_model"):
+        if (cand / "config.json").is_file() and (cand / "model.safetensors").is_file():
+            return cand
+    if not p.exists():
+        raise CheckpointError(f"{p}: no such checkpoint folder")
+    raise CheckpointError(
+        f"{p}: not a policy checkpoint (no config.json + model.safetensors here or in pretrained_model/)"
+    )
+
+
+def load_policy(path: str | Path, device: str = "auto", n_action_steps: int | None = None):
+    """-> (policy in eval mode on `device`, preprocessor, postprocessor). `n_action_steps` sets how many
+    actions of each predicted chunk are executed before the policy is queried again (replanning)."""
+    import json
+
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+    from safetensors import safe_open
+
+    folder = checkpoint_dir(path)
+    device = resolve_device(device)
+    policy_type = json.loads((folder / "config.json").read_text()).get("type")
+    _register_plugin(policy_type)
+    try:
+        cfg = PreTrainedConfig.from_pretrained(folder)
+    except Exception as e:  # draccus raises several types for a bad config
+        raise CheckpointError(
+            f"{folder / 'config.json'}: cannot be read as a lerobot policy config: {e}"
+        ) from e
+    cfg.device = device
+    if n_action_steps is not None:
+        if n_action_steps > getattr(cfg, "chunk_size", n_action_steps):
+            raise CheckpointError(
+                f"replan every {n_action_steps} steps, but the policy predicts chunks of {cfg.chunk_size}"
+            )
+        cfg.n_action_steps = n_action_steps
+    cls = get_policy_class(cfg.type)
+    policy = cls.from_pretrained(folder, config=cfg)
+    with safe_open(folder / "model.safetensors", framework="pt") as f:
+        stored = set(f.keys())
+    expected = set(policy.state_dict())
+    # Tied or buffer-only keys can legitimately be absent from the file; a model key with no stored value
+    # means lerobot left it at its random initialisation.
+    missing = sorted(k for k in expected - stored if not _is_tied(policy, k, stored))
+    if missing:
+        raise CheckpointError(
+            f"{folder / 'model.safetensors'}: {len(missing)} weights of {cfg.type} are not in the "
+            f"checkpoint (e.g. {missing[:3]}); it was saved from another model"
+        )
+    policy.to(device).eval()
+    pre, post = make_pre_post_processors(
+        cfg,
+        pretrained_path=str(folder),
+        preprocessor_overrides={"device_processor": {"device": device}},
+        postprocessor_overrides={"device_processor": {"device": "cpu"}},
+    )
+    return policy, pre, post
+
+
+def _is_tied(policy, key: str, stored: set[str]) -> bool:
+    # safetensors drops the second name of a shared tensor: accept a key whose tensor is shared with a stored one.
+    sd = policy.state_dict(keep_vars=True)
+    ptr = sd[key].data_ptr()
+    return any(sd[k].data_ptr() == ptr for k in stored if k in sd)
+
+
+class LerobotRunner:
+    """Wraps a lerobot policy for a single LIBERO env: numpy observation in, one 7-D action out.
+
+    The chain is lerobot-eval's: `preprocess_observation` -> `LiberoProcessorStep` (180-degree flip to the
+    datasets' orientation, 8-D state) -> the policy's preprocessor (resize to 224 with pad inside pi0,
+    normalise, tokenise) -> `select_action` (its action queue executes `n_action_steps` of each chunk) ->
+    postprocessor (unnormalise)."""
+
+    def __init__(self, policy, preprocessor, postprocessor, action_dim: int = 7):
+        from lerobot.envs.configs import LiberoEnv as LiberoEnvConfig
+
+        self.policy, self.pre, self.post = policy, preprocessor, postprocessor
+        self.env_pre, self.env_post = LiberoEnvConfig().get_env_processors()
+        self.action_dim = action_dim
+
+    def reset(self) -> None:
+        self.policy.reset()
+
+    def act(self, obs: dict[str, Any], instruction: str) -> np.ndarray:
+        import torch
+        from lerobot.envs.utils import preprocess_observation
+
+        batch = preprocess_observation(_batched(obs))
+        batch["task"] = [instruction]
+        batch = self.pre(self.env_pre(batch))
+        with torch.inference_mode():
+            action = self.policy.select_action(batch)
+        action = self.env_post({"action": self.post(action)})["action"]
+        a = action.detach().float().cpu().numpy().reshape(-1)
+        if a.shape[0] < self.action_dim:
+            raise CheckpointError(
+                f"the policy outputs {a.shape[0]}-D actions; LIBERO needs {self.action_dim}"
+            )
+        return a[: self.action_dim]
+
+
+def _batched(obs: Any) -> Any:
+    """Add a batch axis of 1 to every array leaf (lerobot's env pipeline expects vector-env batches)."""
+    if isinstance(obs, dict):
+        return {k: _batched(v) for k, v in obs.items()}
+    arr = np.asarray(obs)
+    return arr[None]
