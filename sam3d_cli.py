@@ -20,6 +20,7 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "eval": ("train.eval.cli", "eval_app", "Evaluate a policy in LIBERO or CALVIN under the paper's protocols."),
     "probe": ("train.eval.cli", "probe_app", "Frozen-representation probe of layer-m features vs the cached targets."),
     "subtasks": ("annotate.subtasks.cli", "subtasks_app", "Split an instruction into subtasks with targets."),
+    "ingest": ("annotate.sources.cli", "ingest_app", "Inspect bags/MCAP/LeRobot/CALVIN; convert bags and MCAP to LeRobot v3."),
 }
 
 
