@@ -60,3 +60,60 @@ def lerobot_dataset_root(tmp_path_factory, synthetic_episodes) -> Path:
     root = tmp_path_factory.mktemp("lerobot") / "synthetic"
     write_lerobot_dataset(root, synthetic_episodes)
     return root
+
+
+# --- Bag / MCAP / CALVIN fixtures (ingest) -------------------------------------------------------------
+# The same synthetic episodes on three cameras (rgb8, bgr8 and JPEG in the ROS bags; JPEG protobuf, raw
+# protobuf and PNG JSON in the plain MCAP), written by rosbags / mcap / numpy in the real layouts. Read-only.
+
+
+@pytest.fixture(scope="session")
+def bag_episodes():
+    """Two synthetic episodes of 20 frames at 10 fps, three cameras (see `annotate.samples_bags`)."""
+    from annotate.samples_bags import make_episodes
+
+    return make_episodes(n_episodes=2, n_frames=20)
+
+
+@pytest.fixture(scope="session")
+def ros2_sqlite_bag(tmp_path_factory, bag_episodes):
+    """A ROS 2 bag folder in sqlite3 storage (`BagFixture`): Image rgb8/bgr8, CompressedImage JPEG,
+    JointState, Float32MultiArray action, String instruction."""
+    from annotate.samples_bags import write_ros2_bag
+
+    return write_ros2_bag(tmp_path_factory.mktemp("ros2_sqlite") / "bag", bag_episodes, storage="sqlite3")
+
+
+@pytest.fixture(scope="session")
+def ros2_mcap_bag(tmp_path_factory, bag_episodes):
+    """The same ROS 2 bag in MCAP storage (`BagFixture`; the .mcap file is `path / "bag.mcap"`)."""
+    from annotate.samples_bags import write_ros2_bag
+
+    return write_ros2_bag(tmp_path_factory.mktemp("ros2_mcap") / "bag", bag_episodes, storage="mcap")
+
+
+@pytest.fixture(scope="session")
+def ros1_bag(tmp_path_factory, bag_episodes):
+    """The same recording as a ROS 1 `.bag` (`BagFixture`)."""
+    from annotate.samples_bags import write_ros1_bag
+
+    return write_ros1_bag(tmp_path_factory.mktemp("ros1") / "episodes.bag", bag_episodes)
+
+
+@pytest.fixture(scope="session")
+def foxglove_mcap(tmp_path_factory, bag_episodes):
+    """A plain MCAP (no ROS profile, `BagFixture`): protobuf foxglove.CompressedImage (JPEG) and RawImage
+    (rgb8), a JSON foxglove.CompressedImage (PNG) and JSON-schema state/action/instruction channels."""
+    from annotate.samples_bags import write_foxglove_mcap
+
+    return write_foxglove_mcap(tmp_path_factory.mktemp("mcap") / "episodes.mcap", bag_episodes)
+
+
+@pytest.fixture(scope="session")
+def calvin_split(tmp_path_factory):
+    """A CALVIN split folder in the raw layout: (root, synthetic episodes, language windows)."""
+    from annotate.samples_calvin import make_calvin_episodes, write_calvin_split
+
+    episodes = make_calvin_episodes(n_episodes=2, n_frames=12)
+    root = tmp_path_factory.mktemp("calvin") / "training"
+    return root, episodes, write_calvin_split(root, episodes)
