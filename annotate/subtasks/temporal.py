@@ -75,19 +75,27 @@ def gripper_closed(signal: np.ndarray, polarity: str = "auto", min_hold: int = 2
     if np.isnan(x[0]):
         x[: np.argmax(~np.isnan(x))] = x[~np.isnan(x)][0]
     lo, hi = float(x.min()), float(x.max())
-    span = hi - lo
-    if span <= 1e-9 * max(1.0, abs(hi)):
+    if hi - lo <= 1e-9 * max(1.0, abs(hi)):
         return np.zeros(x.size, bool)
     if polarity == "auto":
-        # Episodes start with the gripper open: the first frame's level is "open".
-        closed_high = (x[0] - lo) <= (hi - x[0])
+        # Episodes start with the gripper open: the level of the first frames is "open", and closing moves
+        # the signal away from it (up or down, whichever way it goes further).
+        open_level = float(np.median(x[: min(5, x.size)]))
+        closed_high = (hi - open_level) >= (open_level - lo)
     elif polarity in ("closed_high", "closed_low"):
         closed_high = polarity == "closed_high"
+        open_level = float(np.percentile(x, 5 if closed_high else 95))
     else:
         raise ValueError(f"polarity must be auto, closed_high or closed_low, got {polarity!r}")
-    y = (x - lo) / span if closed_high else (hi - x) / span
+    # y: 0 at the open level, 1 at the most closed sample; measured from the open level, so sensor noise
+    # around it stays near 0 instead of being stretched by the noisiest extreme.
+    dev = (x - open_level) if closed_high else (open_level - x)
+    span = float(dev.max())
+    if span <= 1e-9 * max(1.0, abs(hi)):
+        return np.zeros(x.size, bool)
+    y = dev / span
     # Thresholds sit nearer "open" than the midpoint: a hand closed on an object stops part way.
-    enter, leave = 0.4, 0.2
+    enter, leave = 0.25, 0.15
     closed = np.zeros(x.size, bool)
     state = bool(y[0] > enter)
     for t, v in enumerate(y):

@@ -144,7 +144,8 @@ CHAT_TEMPLATE = (
 @dataclass(frozen=True)
 class TinyLMs:
     random_path: Path  # random weights: its answers are garbage (the untrusted-output path)
-    trained_path: Path  # the same architecture trained here to answer TRAINED_INSTRUCTION
+    trained_path: Path  # the same architecture trained here to answer `instruction`
+    instruction: str = TRAINED_INSTRUCTION
 
 
 @pytest.fixture(scope="session")
