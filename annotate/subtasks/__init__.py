@@ -1,0 +1,69 @@
+"""Subtasks: each instruction split into ordered subtasks {text, target, destination}, and every frame of
+an episode assigned to one of them.
+
+    from annotate.subtasks import SubtaskStep, LLMDecomposer, OpenAIChatBackend
+    step = SubtaskStep()                                    # rules + gripper events, the defaults
+    step = SubtaskStep(decomposer=LLMDecomposer(OpenAIChatBackend(base_url=..., model=...), fallback=True))
+    record = step.run(episode)                              # -> schemas.records.EpisodeSubtasks
+"""
+
+from annotate.subtasks.backends import BackendError, Completion, LocalCausalLMBackend, OpenAIChatBackend
+from annotate.subtasks.decompose import (
+    Decomposer,
+    Decomposition,
+    DecompositionError,
+    LLMDecomposer,
+    RuleDecomposer,
+    SubtaskCache,
+    decompose_many,
+)
+from annotate.subtasks.lerobot_language import (
+    LanguageWriteError,
+    read_lerobot_episodes,
+    read_lerobot_subtask_spans,
+    write_lerobot_language,
+)
+from annotate.subtasks.output import SubtaskOutputError, parse_subtasks, subtasks_json_schema
+from annotate.subtasks.prompt import Prompt, load_prompt
+from annotate.subtasks.rules import RuleParseError, decompose_rules
+from annotate.subtasks.step import EpisodeInput, SubtaskEpisode, SubtaskStep
+from annotate.subtasks.temporal import (
+    Assignment,
+    AssignmentConfig,
+    assign_frames,
+    detect_gripper_events,
+    frame_subtask_index,
+)
+
+__all__ = [
+    "Assignment",
+    "AssignmentConfig",
+    "BackendError",
+    "Completion",
+    "Decomposer",
+    "Decomposition",
+    "DecompositionError",
+    "EpisodeInput",
+    "LLMDecomposer",
+    "LanguageWriteError",
+    "LocalCausalLMBackend",
+    "OpenAIChatBackend",
+    "Prompt",
+    "RuleDecomposer",
+    "RuleParseError",
+    "SubtaskCache",
+    "SubtaskEpisode",
+    "SubtaskOutputError",
+    "SubtaskStep",
+    "assign_frames",
+    "decompose_many",
+    "decompose_rules",
+    "detect_gripper_events",
+    "frame_subtask_index",
+    "load_prompt",
+    "parse_subtasks",
+    "read_lerobot_episodes",
+    "read_lerobot_subtask_spans",
+    "subtasks_json_schema",
+    "write_lerobot_language",
+]
