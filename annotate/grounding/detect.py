@@ -1,0 +1,195 @@
+"""Open-vocabulary detectors: Grounding DINO (transformers, the default) and YOLO-World (ultralytics,
+optional). Both take a batch of frames of one camera and one target phrase and return, per frame, the
+detections that pass the thresholds, best first."""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from annotate.grounding.instances import Detection
+from annotate.grounding.models import ModelLoadError
+
+
+@dataclass
+class CallStats:
+    """Model invocations: `frames` counts every frame passed (a batch of n counts n), `batches` the
+    forward passes, `seconds` the wall time spent in them (pre/post-processing included)."""
+
+    frames: int = 0
+    batches: int = 0
+    seconds: float = 0.0
+
+    def add(self, frames: int, seconds: float) -> None:
+        self.frames += frames
+        self.batches += 1
+        self.seconds += seconds
+
+
+class Detector(Protocol):
+    model_id: str
+    weights_sha256: str
+    stats: CallStats
+
+    def detect(
+        self, images: Sequence[np.ndarray], phrase: str, *, box_threshold: float, text_threshold: float
+    ) -> list[list[Detection]]:
+        """`N` frames (`H W 3` uint8 RGB, one camera) -> per frame the hits for `phrase`, best first."""
+        ...
+
+
+def grounding_prompt(phrase: str) -> str:
+    """Grounding DINO's prompt form: lowercase, ending with a period."""
+    return phrase.strip().lower().rstrip(".").strip() + "."
+
+
+@dataclass
+class GroundingDinoDetector:
+    """`GroundingDinoForObjectDetection` + its processor, loaded once (see `models.load_detector`)."""
+
+    model: Any
+    processor: Any
+    model_id: str
+    weights_sha256: str
+    device: str = "cpu"
+    dtype: Any = None
+    batch_size: int = 16
+    stats: CallStats = field(default_factory=CallStats)
+
+    def _phrase_positions(self, input_ids) -> np.ndarray:
+        # The positions of the phrase's own word pieces: not [CLS]/[SEP]/[PAD] and not the closing '.'.
+        tok = self.processor.tokenizer
+        skip = set(tok.all_special_ids) | {tok.convert_tokens_to_ids(".")}
+        ids = input_ids.tolist()
+        return np.array([i for i, t in enumerate(ids) if t not in skip], dtype=np.int64)
+
+    def detect(
+        self, images: Sequence[np.ndarray], phrase: str, *, box_threshold: float, text_threshold: float
+    ) -> list[list[Detection]]:
+        """Grounding DINO's own selection (`post_process_grounded_object_detection`): a query is kept when
+        its best token probability exceeds `box_threshold`; here it must also give one of the phrase's
+        own word pieces more than `text_threshold` (a hit on '.' or [SEP] alone is not the phrase)."""
+        import torch
+
+        prompt = grounding_prompt(phrase)
+        out: list[list[Detection]] = []
+        for start in range(0, len(images), self.batch_size):
+            chunk = [np.asarray(im) for im in images[start : start + self.batch_size]]
+            t0 = time.perf_counter()
+            inputs = self.processor(images=chunk, text=[prompt] * len(chunk), return_tensors="pt")
+            inputs = {k: v.to(self.device) for k, v in inputs.items()}
+            inputs["pixel_values"] = inputs["pixel_values"].to(self.dtype or torch.float32)
+            with torch.inference_mode():
+                outputs = self.model(**inputs)
+            probs = torch.sigmoid(outputs.logits.float()).cpu()  # N Q T
+            boxes = outputs.pred_boxes.float().cpu()  # N Q 4, (cx, cy, w, h) relative to the image
+            positions = torch.from_numpy(self._phrase_positions(inputs["input_ids"][0].cpu()))
+            for i, img in enumerate(chunk):
+                h, w = img.shape[:2]
+                scores = probs[i].max(dim=-1).values
+                text_hit = (
+                    (probs[i][:, positions] > text_threshold).any(dim=-1)
+                    if positions.numel()
+                    else torch.zeros_like(scores, dtype=torch.bool)
+                )
+                keep = (scores > box_threshold) & text_hit
+                cx, cy, bw, bh = boxes[i][keep].unbind(-1)
+                xyxy = torch.stack([cx - bw / 2, cy - bh / 2, cx + bw / 2, cy + bh / 2], dim=-1)
+                xyxy = xyxy * torch.tensor([w, h, w, h], dtype=xyxy.dtype)
+                xyxy[:, 0::2] = xyxy[:, 0::2].clamp(0, w)
+                xyxy[:, 1::2] = xyxy[:, 1::2].clamp(0, h)
+                dets = [
+                    Detection(box=tuple(float(v) for v in b), score=float(s), label=phrase)
+                    for b, s in zip(xyxy.tolist(), scores[keep].tolist(), strict=True)
+                    if b[2] > b[0] and b[3] > b[1]
+                ]
+                out.append(sorted(dets, key=lambda d: (-d.score, d.box)))
+            self.stats.add(len(chunk), time.perf_counter() - t0)
+        return out
+
+
+@dataclass
+class YoloWorldDetector:
+    """YOLO-World through ultralytics, an optional extra (AGPL-3.0, not installed by default).
+
+    Offline limits: only a local `.pt` loads without network (a bare model name makes ultralytics
+    download it from GitHub). Setting a new phrase (`set_classes`) needs OpenAI CLIP, which ultralytics
+    installs from GitHub and whose weights it downloads, so offline only phrases already baked into the
+    `.pt` work (call `set_classes([...])` and `save()` once on a networked machine)."""
+
+    model: Any
+    model_id: str
+    weights_sha256: str
+    device: str = "cpu"
+    batch_size: int = 16
+    stats: CallStats = field(default_factory=CallStats)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, *, device: str = "cpu", batch_size: int = 16) -> YoloWorldDetector:
+        try:
+            from ultralytics import YOLOWorld
+        except ImportError as e:
+            raise ModelLoadError(
+                "YOLO-World needs the optional package 'ultralytics' (AGPL-3.0), which is not installed: "
+                "`pip install ultralytics` (and accept its licence), or use Grounding DINO (the default)"
+            ) from e
+        p = Path(path)
+        if not p.is_file():
+            raise ModelLoadError(
+                f"YOLO-World {path}: no such file; pass a local .pt (a bare name would be downloaded)"
+            )
+        from annotate.grounding.models import _sha256_file
+
+        return cls(
+            model=YOLOWorld(str(p)),
+            model_id=str(p),
+            weights_sha256=_sha256_file(p),
+            device=device,
+            batch_size=batch_size,
+        )
+
+    def _class_index(self, phrase: str) -> int:
+        names = dict(getattr(self.model, "names", {}) or {})
+        for idx, name in names.items():
+            if str(name).strip().lower() == phrase.strip().lower():
+                return int(idx)
+        try:
+            self.model.set_classes([phrase])
+        except Exception as e:  # ultralytics raises whatever its CLIP install/download raised
+            raise ModelLoadError(
+                f"YOLO-World {self.model_id}: setting the phrase {phrase!r} needs CLIP text features, which "
+                f"ultralytics fetches from the network ({type(e).__name__}: {e}); bake the phrases into the "
+                "checkpoint on a networked machine (set_classes + save) or use Grounding DINO"
+            ) from e
+        return 0
+
+    def detect(
+        self, images: Sequence[np.ndarray], phrase: str, *, box_threshold: float, text_threshold: float
+    ) -> list[list[Detection]]:
+        """`text_threshold` does not apply (YOLO-World scores a box per class)."""
+        cls_idx = self._class_index(phrase)
+        out: list[list[Detection]] = []
+        for start in range(0, len(images), self.batch_size):
+            # ultralytics reads numpy frames as OpenCV BGR.
+            chunk = [
+                np.ascontiguousarray(np.asarray(im)[..., ::-1])
+                for im in images[start : start + self.batch_size]
+            ]
+            t0 = time.perf_counter()
+            results = self.model.predict(chunk, conf=box_threshold, device=self.device, verbose=False)
+            for r in results:
+                b = r.boxes
+                dets = [
+                    Detection(box=tuple(float(v) for v in xyxy), score=float(s), label=phrase)
+                    for xyxy, s, c in zip(b.xyxy.tolist(), b.conf.tolist(), b.cls.tolist(), strict=True)
+                    if int(c) == cls_idx
+                ]
+                out.append(sorted(dets, key=lambda d: (-d.score, d.box)))
+            self.stats.add(len(chunk), time.perf_counter() - t0)
+        return out

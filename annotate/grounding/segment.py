@@ -1,0 +1,215 @@
+"""SAM2.1 through transformers: `Sam2Model` turns a box on a keyframe into a mask, `Sam2VideoModel` carries
+a mask through the other frames of a subtask, forwards and backwards.
+
+The video session is fed lazily: frames are read from the episode's frame source a chunk at a time in the
+order they are tracked, their image features computed in one batched encoder pass and put in the
+session's feature cache, so a subtask's frames are never all decoded or resized at once.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from annotate.grounding.detect import CallStats
+from annotate.grounding.instances import Box
+
+
+class FrameSource(Protocol):
+    """One camera's frames of an episode: `len()` frames, `source[a:b]` -> `T H W 3` uint8 RGB.
+    A numpy array is one; a lazy decoder only has to support slicing."""
+
+    def __len__(self) -> int: ...
+
+    def __getitem__(self, index: slice) -> np.ndarray: ...
+
+
+@dataclass(frozen=True)
+class SeedMask:
+    """Sam2Model's answer to a box prompt: the mask at frame resolution, SAM's predicted IoU and its
+    object-presence logit."""
+
+    mask: np.ndarray  # H W bool
+    iou_score: float
+    object_logit: float
+
+
+@dataclass
+class Sam2Segmenter:
+    """Both SAM2.1 models and their processors, loaded once from one checkpoint (`models.load_segmenter`)."""
+
+    image_model: Any
+    image_processor: Any
+    video_model: Any
+    video_processor: Any
+    model_id: str
+    weights_sha256: str
+    device: str = "cpu"
+    dtype: Any = None
+    batch_size: int = 16
+    image_stats: CallStats = field(default_factory=CallStats)
+    video_stats: CallStats = field(default_factory=CallStats)
+
+    def box_masks(
+        self, images: Sequence[np.ndarray], boxes: Sequence[Box], mask_threshold: float = 0.0
+    ) -> list[SeedMask]:
+        """One box per image (`H W 3` uint8 RGB) -> one mask per image, batched."""
+        import torch
+
+        if len(images) != len(boxes):
+            raise ValueError(f"{len(images)} images but {len(boxes)} boxes")
+        out: list[SeedMask] = []
+        for start in range(0, len(images), self.batch_size):
+            chunk = [np.asarray(im) for im in images[start : start + self.batch_size]]
+            chunk_boxes = [[list(map(float, b))] for b in boxes[start : start + self.batch_size]]
+            t0 = time.perf_counter()
+            inputs = self.image_processor(images=chunk, input_boxes=chunk_boxes, return_tensors="pt")
+            pixel_values = inputs["pixel_values"].to(self.device, self.dtype or torch.float32)
+            with torch.inference_mode():
+                res = self.image_model(
+                    pixel_values=pixel_values,
+                    input_boxes=inputs["input_boxes"].to(self.device),
+                    multimask_output=False,
+                )
+            masks = self.image_processor.post_process_masks(
+                list(res.pred_masks.float().cpu()), inputs["original_sizes"], mask_threshold=mask_threshold
+            )
+            for i in range(len(chunk)):
+                out.append(
+                    SeedMask(
+                        mask=masks[i][0, 0].numpy().astype(bool),
+                        iou_score=float(res.iou_scores[i].flatten()[0]),
+                        object_logit=float(res.object_score_logits[i].flatten()[0]),
+                    )
+                )
+            self.image_stats.add(len(chunk), time.perf_counter() - t0)
+        return out
+
+    def open_track(self, frames: FrameSource, start: int, stop: int) -> Sam2Track:
+        """A video session over `frames[start:stop]` (local frame t = source frame start + t)."""
+        return Sam2Track(self, frames, start, stop)
+
+
+class Sam2Track:
+    """One object carried through one span of one camera by `Sam2VideoModel`.
+
+    `seed(t, mask)` makes local frame t a conditioning frame holding `mask` (replacing whatever the tracker
+    had said there); `step(t, reverse)` tracks frame t from the memory of the frames before it in the
+    direction of travel. Call `plan(order)` first with the order frames will be visited, so image features
+    are computed in batches ahead of use."""
+
+    OBJ_ID = 1
+
+    def __init__(self, segmenter: Sam2Segmenter, frames: FrameSource, start: int, stop: int):
+        import torch
+        from transformers.models.sam2_video.modeling_sam2_video import Sam2VideoInferenceSession
+
+        self.seg = segmenter
+        self.frames, self.start, self.n = frames, start, stop - start
+        first = np.asarray(frames[start : start + 1])[0]
+        self.height, self.width = first.shape[:2]
+        dtype = segmenter.dtype or torch.float32
+        n, track = self.n, self
+
+        class _Session(Sam2VideoInferenceSession):
+            # The stock session holds every preprocessed frame; this one knows the span's length and reads
+            # a frame on demand (only hit if a frame's features were evicted before use).
+            @property
+            def num_frames(self) -> int:
+                return n
+
+            def get_frame(self, frame_idx: int):
+                return track._pixels([frame_idx])[0].to(self.inference_device)
+
+        self.session = _Session(
+            video=None,
+            video_height=self.height,
+            video_width=self.width,
+            inference_device=segmenter.device,
+            inference_state_device=segmenter.device,
+            video_storage_device="cpu",
+            dtype=dtype,
+            max_vision_features_cache_size=segmenter.batch_size + 1,
+        )
+        self._order: list[int] = list(range(self.n))
+        self._pos = {t: i for i, t in enumerate(self._order)}
+
+    def plan(self, order: Sequence[int]) -> None:
+        self._order = list(order)
+        self._pos = {t: i for i, t in enumerate(self._order)}
+
+    def _pixels(self, local: Sequence[int]):
+        import torch
+
+        lo, hi = min(local), max(local) + 1
+        block = np.asarray(self.frames[self.start + lo : self.start + hi])
+        video = [block[t - lo] for t in local]
+        proc = self.seg.video_processor.video_processor(videos=[video], return_tensors="pt")
+        return proc["pixel_values_videos"][0].to(self.seg.dtype or torch.float32)
+
+    def _ensure_features(self, t: int) -> None:
+        import torch
+
+        cache = self.session.cache
+        if t in cache._vision_features:
+            return
+        i = self._pos.get(t)
+        todo = [t] if i is None else self._order[i : i + self.seg.batch_size]
+        t0 = time.perf_counter()
+        pixels = self._pixels(todo).to(self.seg.device)
+        with torch.inference_mode():
+            feats = self.seg.video_model.get_image_features(pixels, return_dict=True)
+        # Batched encoder pass, then one cache entry per frame in the layout `_prepare_vision_features`
+        # reads: lists of (HW, 1, C) tensors.
+        cache.clear_all()
+        for j, frame_idx in enumerate(todo):
+            cache.cache_vision_features(
+                frame_idx,
+                {
+                    "vision_feats": [f[:, j : j + 1].clone() for f in feats.fpn_hidden_states],
+                    "vision_pos_embeds": [p[:, j : j + 1].clone() for p in feats.fpn_position_encoding],
+                },
+            )
+        self.seg.video_stats.seconds += time.perf_counter() - t0
+
+    def _mask(self, pred_masks, threshold: float = 0.0) -> np.ndarray:
+        masks = self.seg.video_processor.post_process_masks(
+            [pred_masks.float().cpu()], original_sizes=[[self.height, self.width]], mask_threshold=threshold
+        )
+        return masks[0][0, 0].numpy().astype(bool)
+
+    def seed(self, t: int, mask: np.ndarray) -> None:
+        import torch
+
+        s = self.session
+        idx = s.obj_id_to_idx(self.OBJ_ID)
+        # A frame already tracked would take the new mask as a mere correction (a non-conditioning
+        # memory); forgetting the tracked output makes it a conditioning frame, as a fresh prompt is.
+        s.frames_tracked_per_obj[idx].pop(t, None)
+        s.output_dict_per_obj[idx]["non_cond_frame_outputs"].pop(t, None)
+        s.output_dict_per_obj[idx]["cond_frame_outputs"].pop(t, None)
+        self._ensure_features(t)
+        t0 = time.perf_counter()
+        self.seg.video_processor.add_inputs_to_inference_session(
+            s, frame_idx=t, obj_ids=self.OBJ_ID, input_masks=np.asarray(mask, dtype=bool)
+        )
+        with torch.inference_mode():
+            self.seg.video_model(inference_session=s, frame_idx=t)
+        self.seg.video_stats.add(1, time.perf_counter() - t0)
+
+    def step(self, t: int, reverse: bool = False) -> tuple[np.ndarray, float]:
+        """Track local frame t -> (`H W` bool mask, object-score logit; < 0 means SAM2 sees no object)."""
+        import torch
+
+        self._ensure_features(t)
+        t0 = time.perf_counter()
+        with torch.inference_mode():
+            out = self.seg.video_model(inference_session=self.session, frame_idx=t, reverse=reverse)
+        mask = self._mask(out.pred_masks)
+        logit = float(out.object_score_logits.flatten()[0])
+        self.seg.video_stats.add(1, time.perf_counter() - t0)
+        return mask, logit
