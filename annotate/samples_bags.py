@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import base64
 import json
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -74,9 +74,16 @@ class BagFixture:
         return sum(self.message_counts.values())
 
 
-def episode_frame_stamps(episodes: Sequence[SyntheticEpisode]) -> list[np.ndarray]:
+# (episode, frame, topic, fields) -> fields to write, or None to drop the message: lets a test write a bag
+# with one defect (a NaN, a stamp going backwards, a silent camera) through the same writer.
+Edit = Callable[[int, int, str, dict], dict | None]
+
+
+def episode_frame_stamps(
+    episodes: Sequence[SyntheticEpisode], start_ns: int = BASE_TIME_NS
+) -> list[np.ndarray]:
     """Capture time (ns) of every frame: episodes back to back with `EPISODE_GAP_NS` of silence."""
-    stamps, start = [], BASE_TIME_NS
+    stamps, start = [], start_ns
     for ep in episodes:
         period = round(1e9 / ep.fps)
         stamps.append(start + period * np.arange(ep.length, dtype=np.int64))
@@ -129,11 +136,17 @@ def encode_compressed(rgb: np.ndarray, fmt: str, quality: int = 95) -> bytes:
 
 
 def _timeline(
-    episodes: Sequence[SyntheticEpisode], encodings: dict[str, str], pad: int, zero_stamps: bool
+    episodes: Sequence[SyntheticEpisode],
+    encodings: dict[str, str],
+    pad: int,
+    zero_stamps: bool,
+    edit: Edit | None = None,
+    start_ns: int = BASE_TIME_NS,
 ) -> Iterable[tuple[int, str, str, dict]]:
     """Every message of every episode as (log_ns, topic, role, fields), sorted by log time."""
     events: list[tuple[int, str, str, dict]] = []
-    for ep, stamps in zip(episodes, episode_frame_stamps(episodes), strict=True):
+    for e, (ep, stamps) in enumerate(zip(episodes, episode_frame_stamps(episodes, start_ns), strict=True)):
+        first = len(events)
         events.append(
             (int(stamps[0]) - INSTRUCTION_LEAD_NS, INSTRUCTION_TOPIC, "instruction", {"text": ep.instruction})
         )
@@ -167,7 +180,15 @@ def _timeline(
                 )
             )
             events.append((stamp + ACTION_LOG_OFFSET_NS, ACTION_TOPIC, "action", {"data": ep.action[t]}))
-    events.sort(key=lambda e: e[0])
+        if edit is not None:
+            kept, frame = [], {}
+            for log_ns, topic, role, fields in events[first:]:
+                t = frame.get(topic, 0)
+                frame[topic] = t + 1
+                if (new := edit(e, t, topic, dict(fields))) is not None:
+                    kept.append((log_ns, topic, role, new))
+            events[first:] = kept
+    events.sort(key=lambda ev: ev[0])
     return events
 
 
@@ -220,7 +241,9 @@ def _ros_messages(ts, ros1: bool):
     return {"camera": camera, "state": state, "action": action, "instruction": instruction}
 
 
-def _write_ros(path: Path, episodes, encodings, pad, zero_stamps, ros1: bool, storage: str) -> dict[str, int]:
+def _write_ros(
+    path: Path, episodes, encodings, pad, zero_stamps, ros1: bool, storage: str, edit, start_ns
+) -> dict[str, int]:
     from rosbags.typesys import Stores, get_typestore
 
     ts = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
@@ -240,7 +263,7 @@ def _write_ros(path: Path, episodes, encodings, pad, zero_stamps, ros1: bool, st
     counts: dict[str, int] = {}
     connections: dict[str, object] = {}
     with writer:
-        for log_ns, topic, role, fields in _timeline(episodes, encodings, pad, zero_stamps):
+        for log_ns, topic, role, fields in _timeline(episodes, encodings, pad, zero_stamps, edit, start_ns):
             msgtype, msg = builders[role](fields)
             if topic not in connections:
                 connections[topic] = writer.add_connection(topic, msgtype, typestore=ts)
@@ -249,7 +272,7 @@ def _write_ros(path: Path, episodes, encodings, pad, zero_stamps, ros1: bool, st
     return counts
 
 
-def _fixture(path, kind, episodes, encodings, counts) -> BagFixture:
+def _fixture(path, kind, episodes, encodings, counts, start_ns) -> BagFixture:
     return BagFixture(
         path=Path(path),
         kind=kind,
@@ -257,7 +280,7 @@ def _fixture(path, kind, episodes, encodings, counts) -> BagFixture:
         cameras={k: camera_topic(k, e) for k, e in encodings.items()},
         encodings={camera_topic(k, e): e for k, e in encodings.items()},
         message_counts=counts,
-        frame_stamps_ns=episode_frame_stamps(episodes),
+        frame_stamps_ns=episode_frame_stamps(episodes, start_ns),
     )
 
 
@@ -268,11 +291,14 @@ def write_ros2_bag(
     encodings: dict[str, str] | None = None,
     pad: int = 0,
     zero_stamps: bool = False,
+    edit: Edit | None = None,
+    start_ns: int = BASE_TIME_NS,
 ) -> BagFixture:
-    """A ROS 2 bag folder (`storage` "sqlite3" or "mcap") written by rosbags; `path` must not exist."""
+    """A ROS 2 bag folder (`storage` "sqlite3" or "mcap") written by rosbags; `path` must not exist.
+    `pad`: bytes of row padding in raw images; `zero_stamps`: header stamps 0; `edit`: see `Edit`."""
     encodings = dict(encodings or DEFAULT_ENCODINGS)
-    counts = _write_ros(Path(path), episodes, encodings, pad, zero_stamps, ros1=False, storage=storage)
-    return _fixture(path, f"ros2-{storage}", episodes, encodings, counts)
+    counts = _write_ros(Path(path), episodes, encodings, pad, zero_stamps, False, storage, edit, start_ns)
+    return _fixture(path, f"ros2-{storage}", episodes, encodings, counts, start_ns)
 
 
 def write_ros1_bag(
@@ -281,11 +307,13 @@ def write_ros1_bag(
     encodings: dict[str, str] | None = None,
     pad: int = 0,
     zero_stamps: bool = False,
+    edit: Edit | None = None,
+    start_ns: int = BASE_TIME_NS,
 ) -> BagFixture:
-    """A ROS 1 `.bag` written by rosbags; `path` must not exist."""
+    """A ROS 1 `.bag` written by rosbags; `path` must not exist (options as for `write_ros2_bag`)."""
     encodings = dict(encodings or DEFAULT_ENCODINGS)
-    counts = _write_ros(Path(path), episodes, encodings, pad, zero_stamps, ros1=True, storage="")
-    return _fixture(path, "ros1", episodes, encodings, counts)
+    counts = _write_ros(Path(path), episodes, encodings, pad, zero_stamps, True, "", edit, start_ns)
+    return _fixture(path, "ros1", episodes, encodings, counts, start_ns)
 
 
 # Plain MCAP: the JSON schemas of the state/action/instruction channels (JSON Schema, draft 2020-12).
@@ -333,6 +361,8 @@ def write_foxglove_mcap(
     encodings: dict[str, str] | None = None,
     json_cameras: Sequence[str] = ("observation.images.side",),
     zero_stamps: bool = False,
+    edit: Edit | None = None,
+    chunk_size: int = 1024 * 1024,
 ) -> BagFixture:
     """A plain MCAP (no ROS profile) written by mcap: cameras as protobuf `foxglove.CompressedImage`
     (jpeg/png) or `foxglove.RawImage` (raw encodings), the compressed cameras in `json_cameras` as JSON
@@ -349,7 +379,7 @@ def write_foxglove_mcap(
     channels: dict[str, int] = {}
     path = Path(path)
     with open(path, "xb") as f:
-        writer = Writer(f)
+        writer = Writer(f, chunk_size=chunk_size)  # small chunks: a truncated copy keeps whole chunks
         writer.start(profile="", library="sam3d-vla samples_bags")
 
         def channel(topic: str, schema: str | type) -> int:
@@ -371,7 +401,7 @@ def write_foxglove_mcap(
         def stamp_json(ns: int) -> dict:
             return {"sec": ns // 10**9, "nsec": ns % 10**9}
 
-        for log_ns, topic, role, fld in _timeline(episodes, encodings, 0, zero_stamps):
+        for log_ns, topic, role, fld in _timeline(episodes, encodings, 0, zero_stamps, edit):
             if role == "camera":
                 stamp = Timestamp(seconds=fld["stamp"] // 10**9, nanos=fld["stamp"] % 10**9)
                 if "format" in fld and fld["key"] in json_cameras:
@@ -415,7 +445,7 @@ def write_foxglove_mcap(
             else:
                 add(topic, "sam3d.Instruction", log_ns, json.dumps({"text": fld["text"]}).encode())
         writer.finish()
-    return _fixture(path, "mcap-foxglove", episodes, encodings, counts)
+    return _fixture(path, "mcap-foxglove", episodes, encodings, counts, BASE_TIME_NS)
 
 
 def make_episodes(
@@ -442,11 +472,13 @@ def jpeg_roundtrip(rgb: np.ndarray, quality: int = 95) -> np.ndarray:
 __all__ = [
     "ACTION_TOPIC",
     "BagFixture",
+    "Edit",
     "INSTRUCTION_TOPIC",
     "STATE_TOPIC",
     "camera_topic",
     "encode_raw",
     "episode_frame_stamps",
+    "jpeg_roundtrip",
     "make_episodes",
     "write_foxglove_mcap",
     "write_ros1_bag",

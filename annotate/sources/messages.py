@@ -280,7 +280,7 @@ class RosbagsLog(MessageLog):
                     continue
                 store.register(types)
             except Exception as err:  # rosbags' TypesysError and parser errors on odd definitions
-                first = str(err).strip().splitlines()[0][:160]
+                first = " ".join(str(err).split())[:120]
                 problems[topic] = f"type {conn.msgtype} could not be built from its definition ({first})"
         return store, problems
 
@@ -459,7 +459,7 @@ class McapLog(MessageLog):
                 else:
                     store.register(get_types_from_idl(text))
             except Exception as err:
-                first = str(err).strip().splitlines()[0][:160]
+                first = " ".join(str(err).split())[:120]
                 raise IngestError(
                     f"type {schema.name} could not be built from its definition ({first})"
                 ) from err
@@ -502,6 +502,8 @@ class McapLog(MessageLog):
         except (EndOfFile, McapError, ValueError, EOFError):
             if topics is None:  # the scan for the time range: stop at the cut
                 return
+            if stop_ns is not None and f.truncated_at_ns is not None and stop_ns <= f.truncated_at_ns + 1:
+                return  # the range ends before the cut: everything in it was complete
             raise IngestError(
                 f"MCAP file is truncated (no summary; the last complete message is number {n}, log time "
                 f"{f.truncated_at_ns}); the requested time range runs into the cut",

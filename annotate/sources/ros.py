@@ -189,10 +189,11 @@ class RosSource:
 
     # -- episode boundaries
 
-    def _windows(self, log: MessageLog) -> list[tuple[int, int]]:
-        """Log-time windows [start, stop) of the episodes of one recording."""
+    def _windows(self, log: MessageLog) -> list[tuple[int, int | None]]:
+        """Log-time windows [start, stop) of the episodes of one recording; the last one is open-ended (None),
+        so in a truncated file it is the one that runs into the cut."""
         split = self.mapping.episodes
-        end = log.end_ns + 1
+        end = None
         if split.split == "file":
             return [(log.start_ns, end)]
         if split.split == "marker":
@@ -200,7 +201,8 @@ class RosSource:
             if not times.size:
                 raise IngestError("the marker topic has no messages", topic=split.marker_topic)
             starts = list(times)
-            return [(int(a), int(b)) for a, b in zip(starts, starts[1:] + [end], strict=True) if b > a]
+            stops = [int(t) for t in starts[1:]] + [end]
+            return [(int(a), b) for a, b in zip(starts, stops, strict=True) if b is None or b > a]
         clock_topic = self._topic_of(self.mapping.clock_key)
         times = self._times(log, clock_topic)
         if not times.size:
@@ -343,7 +345,7 @@ class RosSource:
         )
         info = {
             "source_files": [str(p) for p in rec],
-            "window_ns": [int(window[0]), int(window[1])],
+            "window_ns": [int(window[0]), None if window[1] is None else int(window[1])],
             "first_tick_ns": first_tick,
             "clock_topic": clock,
             "ticks": res.n_ticks,
