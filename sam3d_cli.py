@@ -17,6 +17,8 @@ from typer.core import TyperGroup
 COMMANDS: dict[str, tuple[str, str, str]] = {
     "schema": ("schemas.cli", "schema_app", "Export the store contract as JSON Schema."),
     "verify": ("schemas.cli", "verify_app", "Check a feature store against the contract (exit 0/3/1)."),
+    "annotate": ("annotate.cli", "app", "Annotate a dataset into a feature store (resumable; runs verify at the end)."),
+    "inspect": ("annotate.inspect", "app", "Render masks, boxes, token grids and subtasks of a store; HTML report."),
     "eval": ("train.eval.cli", "eval_app", "Evaluate a policy in LIBERO or CALVIN under the paper's protocols."),
     "probe": ("train.eval.cli", "probe_app", "Frozen-representation probe of layer-m features vs the cached targets."),
     "subtasks": ("annotate.subtasks.cli", "subtasks_app", "Split an instruction into subtasks with targets."),

@@ -1,0 +1,129 @@
+"""One episode through the steps: decoded frames in, the store's rows and object tokens out.
+
+`EpisodeAnnotator` holds the steps (models loaded once, by whoever built it: the local process or one
+Ray actor) and the step cache. It never writes the store: the driver does, so the journal has a single
+writer per process and the order of its lines does not depend on which worker finished first.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from annotate.pipeline.cache import StepCache
+from annotate.pipeline.steps import KINDS, EpisodeWork, Step, step_key
+from schemas import codec
+from schemas.records import EpisodeSubtasks
+
+
+class AnnotateError(RuntimeError):
+    """A step failed on an episode; the message names the episode (and frame / camera where known)."""
+
+    exit_code = 1
+
+
+@dataclass
+class EpisodeResult:
+    episode_index: int
+    subtasks: EpisodeSubtasks
+    rows: list[dict[str, Any]]  # FRAME_ROWS_SCHEMA fields but token_offset / token_count
+    tokens: list[np.ndarray]  # per row, k_i D_T
+    record: dict[str, Any]  # deterministic facts (calls it took, no-target counts, mask areas)
+    seconds: dict[str, float] = field(default_factory=dict)  # this run's wall seconds per stage
+    cache_hits: dict[str, bool] = field(default_factory=dict)
+
+
+def decode_frames(episode, cameras: Sequence[str]) -> dict[str, np.ndarray]:
+    """Every frame of every camera, `T H W 3` uint8 (one episode's working set)."""
+    out = {}
+    for cam in cameras:
+        frames = list(episode.frames(cam))
+        if len(frames) != episode.length:
+            raise AnnotateError(
+                f"episode {episode.episode_index} camera {cam}: {len(frames)} frames decoded, "
+                f"the episode has {episode.length}"
+            )
+        out[cam] = np.stack(frames)
+    return out
+
+
+@dataclass
+class EpisodeAnnotator:
+    steps: list[Step]
+    cache: StepCache | None
+    fingerprint: str  # the source dataset's, part of every cache key
+    cameras: tuple[str, ...]
+
+    def __post_init__(self) -> None:
+        self._keys = {s.name: step_key(s) for s in self.steps}
+
+    def annotate(self, episode, frames: dict[str, np.ndarray], index_start: int) -> EpisodeResult:
+        work = EpisodeWork(episode, frames, self.cameras, index_start)
+        e = work.episode_index
+        digests: dict[str, str] = {}
+        calls = dict.fromkeys(KINDS, 0)
+        seconds = dict.fromkeys(KINDS, 0.0)
+        hits: dict[str, bool] = {}
+        for step in self.steps:
+            key = self._keys[step.name]
+            ih = StepCache.input_hash(self.fingerprint, e, {n: digests[n] for n in step.needs})
+            entry = self.cache.get(key, e, ih) if (step.cached and self.cache is not None) else None
+            if entry is not None:
+                work.outputs[step.name] = step.load(entry.value)
+                digests[step.name] = entry.digest
+                step_calls = entry.calls
+                hits[step.name] = True
+            else:
+                try:
+                    out = step.run(work)
+                except AnnotateError:
+                    raise
+                except Exception as err:
+                    where = getattr(episode, "origin", "")
+                    raise AnnotateError(
+                        f"{where + ': ' if where else ''}episode {e}: step {step.name} failed: "
+                        f"{type(err).__name__}: {err}"
+                    ) from err
+                work.outputs[step.name] = out.value
+                step_calls = out.calls
+                for k, v in out.seconds.items():
+                    seconds[k] = seconds.get(k, 0.0) + v
+                if step.cached and self.cache is not None:
+                    digests[step.name] = self.cache.put(key, e, ih, step.dump(out.value), dict(out.calls))
+                hits[step.name] = False
+            for k, v in step_calls.items():
+                calls[k] = calls.get(k, 0) + int(v)
+        t0 = time.perf_counter()
+        result = self._assemble(work, calls)
+        seconds["assemble"] = time.perf_counter() - t0
+        result.seconds, result.cache_hits = seconds, hits
+        return result
+
+    def _assemble(self, work: EpisodeWork, calls: dict[str, int]) -> EpisodeResult:
+        subtasks: EpisodeSubtasks = work.outputs["subtasks"]
+        g = work.outputs["grounding"]
+        t = work.outputs["teacher"]
+        rows, areas, missing = [], [], 0
+        for i, row in enumerate(g.rows):
+            row = dict(row, token_mask=codec.bitmap_pack(t.token_masks[i]))
+            rows.append(row)
+            if row["has_target"]:
+                areas.append(codec.rle_area(row["mask_rle"]) / max(1, row["mask_height"] * row["mask_width"]))
+            else:
+                missing += 1
+        record = {
+            "episode_index": work.episode_index,
+            "frames": subtasks.length,
+            "camera_frames": len(rows),
+            "calls": calls,
+            "frames_without_target": missing,
+            "mask_area_sum": float(np.sum(areas)) if areas else 0.0,
+            "masks": len(areas),
+            "object_tokens": int(sum(len(x) for x in t.tokens)),
+            "steps": dict(self._keys),
+        }
+        return EpisodeResult(work.episode_index, subtasks, rows, t.tokens, record)

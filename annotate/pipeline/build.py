@@ -1,0 +1,119 @@
+"""Building the steps a config names: the models are loaded here, once per process (or per Ray actor).
+
+The `tiny` preset first writes its models (real architectures, tiny, random weights, seeded so every
+build is identical) under `config.tiny_models_dir` and then loads them through exactly the loaders a
+real checkpoint goes through.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from annotate.pipeline.config import AnnotateConfig, ConfigError
+from annotate.pipeline.steps import Grounding, Step, Subtasks, Teacher
+from schemas.manifest import StudentGrid, TokenMaskRule
+
+TINY_TEACHER_DIR = "teacher-tiny-random"
+
+
+@dataclass(frozen=True)
+class ModelPaths:
+    detector: str
+    segmenter: str
+    teacher: str
+
+
+def model_paths(cfg: AnnotateConfig) -> ModelPaths:
+    """Where each model comes from (building the tiny preset's models if asked and not there yet)."""
+    from annotate.grounding.models import DEFAULT_DETECTOR, DEFAULT_SEGMENTER
+
+    if cfg.preset == "tiny":
+        from annotate.grounding.models import build_tiny
+
+        tiny = None
+        if cfg.detector is None or cfg.segmenter is None:
+            tiny = build_tiny(cfg.tiny_models_dir)
+        teacher = cfg.teacher or str(ensure_tiny_teacher(cfg.tiny_models_dir))
+        return ModelPaths(
+            detector=cfg.detector or str(tiny.detector),
+            segmenter=cfg.segmenter or str(tiny.segmenter),
+            teacher=teacher,
+        )
+    if cfg.teacher is None:
+        raise ConfigError(
+            "--teacher PATH is required with --preset default: a teacher folder made once from SAM 3D's "
+            "checkpoint with `sam3d teacher convert ss_generator.ckpt --out teacher/` (or a DINOv2 one); "
+            "--preset tiny uses a tiny random-weight teacher instead"
+        )
+    return ModelPaths(cfg.detector or DEFAULT_DETECTOR, cfg.segmenter or DEFAULT_SEGMENTER, cfg.teacher)
+
+
+def ensure_tiny_teacher(root: Path) -> Path:
+    from annotate.teacher import write_random_teacher
+    from annotate.teacher.weights import TeacherError, load_teacher_model
+
+    folder = Path(root) / TINY_TEACHER_DIR
+    try:
+        load_teacher_model(folder)
+        return folder
+    except (TeacherError, OSError, ValueError):
+        return write_random_teacher(folder, "tiny", seed=0)
+
+
+def token_rule(cfg: AnnotateConfig) -> TokenMaskRule:
+    return TokenMaskRule(tau=cfg.tau, dilation=cfg.dilation)
+
+
+def build_steps(cfg: AnnotateConfig, paths: ModelPaths, grid: StudentGrid = StudentGrid()) -> list[Step]:
+    """subtasks -> grounding -> teacher, models loaded on `cfg.device`."""
+    from annotate.grounding.models import load_detector, load_segmenter, resolve_device
+    from annotate.grounding.step import GroundingConfig, GroundingStep
+    from annotate.subtasks.cli import SubtasksConfig, UsageError, build_decomposer
+    from annotate.subtasks.temporal import AssignmentConfig
+    from annotate.teacher import TargetConfig, load_teacher
+
+    scfg = SubtasksConfig(
+        backend=cfg.llm,
+        url=cfg.llm_url,
+        model=cfg.llm_model,
+        model_path=cfg.llm_model_path,
+        fallback=cfg.llm_fallback,
+        cache_dir=cfg.step_cache_dir / "llm" if cfg.llm != "rules" else None,
+    )
+    try:
+        decomposer = build_decomposer(scfg)
+    except UsageError as e:
+        raise ConfigError(
+            str(e)
+            .replace("--backend", "--llm")
+            .replace("--model-path", "--llm-model-path")
+            .replace("--model ", "--llm-model ")
+        ) from None
+    model_id = {
+        "rules": "rules",
+        "openai": f"openai:{cfg.llm_model}",
+        "local": f"local:{cfg.llm_model_path}",
+    }[cfg.llm]
+    subtasks = Subtasks.make(decomposer, AssignmentConfig(), model_id)
+
+    device = resolve_device(cfg.device)
+    detector = load_detector(paths.detector, device=device, dtype=cfg.dtype, batch_size=cfg.batch_size)
+    segmenter = load_segmenter(paths.segmenter, device=device, dtype=cfg.dtype, batch_size=cfg.batch_size)
+    gcfg = GroundingConfig(
+        box_threshold=cfg.box_threshold,
+        text_threshold=cfg.text_threshold,
+        redetect_every=cfg.redetect_every,
+        token_mask=token_rule(cfg),
+        grid=grid,
+    )
+    grounding = Grounding(GroundingStep(detector=detector, segmenter=segmenter, config=gcfg))
+
+    teacher_dtype = (
+        None if cfg.dtype == "auto" else {"bf16": "bfloat16", "fp32": "float32"}.get(cfg.dtype, cfg.dtype)
+    )
+    teacher = load_teacher(paths.teacher, device=device, dtype=teacher_dtype)
+    tcfg = TargetConfig(
+        input_mode=cfg.teacher_mode, projection=cfg.teacher_projection, batch_size=cfg.batch_size
+    )
+    return [subtasks, grounding, Teacher(teacher, tcfg, grid)]

@@ -1,0 +1,115 @@
+"""The resolved settings of one `sam3d annotate` run, and the named presets.
+
+`AnnotateConfig` is what the CLI builds and `run()` takes; it is written as JSON beside the store
+(`DIR/annotate/config.json`). Presets fill in the models: `tiny` builds each real architecture tiny with
+random weights (saved with `save_pretrained`, loaded back through the same path a real checkpoint takes:
+tests, the demo), `default` names the real checkpoints (Grounding DINO base, SAM2.1 hiera-large; the
+SAM 3D teacher must be given, converted once with `sam3d teacher convert`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from annotate.pipeline.plan import EpisodeRange, Shard
+
+PRESETS = ("tiny", "default")
+
+
+class ConfigError(ValueError):
+    """A bad option value; the message names the option."""
+
+
+def default_models_dir() -> Path:
+    """Where the `tiny` preset's models are built (once): `$SAM3D_CACHE/models`, else ~/.cache/sam3d/models."""
+    base = os.environ.get("SAM3D_CACHE") or str(
+        Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "sam3d"
+    )
+    return Path(base) / "models"
+
+
+@dataclass(frozen=True)
+class AnnotateConfig:
+    dataset: str  # a LeRobot v3 root or repo id, a bag / MCAP file, or a folder of them (with mapping)
+    out: Path
+    mapping: Path | None = None  # TOML topic mapping for bags / MCAP (`sam3d ingest inspect` proposes one)
+    preset: str = "default"
+    episodes: EpisodeRange = EpisodeRange()
+    shard: Shard = Shard()
+    executor: Literal["local", "ray"] = "local"
+    workers: int = 1  # Ray actors (one model copy each); one per GPU on a GPU node
+    gpus_per_worker: float = 0.0  # Ray: GPUs each actor reserves (1 on a GPU node)
+    overwrite: bool = False
+    dry_run: bool = False
+    gpu: str = "h100"  # --dry-run: the GPU the estimate is for
+    step_cache: Path | None = None  # default DIR/step_cache
+    models_dir: Path | None = None  # tiny preset: where the tiny models are built (default_models_dir())
+    device: str = "auto"
+    dtype: str = "auto"
+    cameras: tuple[str, ...] | None = None  # default: every camera of the dataset, in its order
+    progress: bool = True
+    # subtasks
+    llm: Literal["rules", "openai", "local"] = "rules"
+    llm_model: str | None = None  # openai: the served model name
+    llm_url: str = "http://127.0.0.1:8000/v1"
+    llm_model_path: Path | None = None  # local: a transformers causal LM folder
+    llm_fallback: bool = False  # an LLM that fails validation falls back to the rules (recorded)
+    # grounding
+    detector: str | None = None  # hub id or folder; None: the preset's
+    segmenter: str | None = None
+    box_threshold: float = 0.35
+    text_threshold: float = 0.25
+    redetect_every: int = 25
+    batch_size: int = 16
+    # token masks
+    tau: float = 0.5
+    dilation: int = 0
+    # teacher
+    teacher: str | None = None  # converted SAM 3D teacher folder (or a DINOv2 one); None: the preset's
+    teacher_mode: Literal["full", "crop"] = "full"
+    teacher_projection: bool = False
+    token_dtype: Literal["float16", "float32", "int8"] = "float16"
+    extra: dict[str, Any] = field(default_factory=dict)  # forward-compatible knobs, recorded verbatim
+
+    def __post_init__(self) -> None:
+        if self.preset not in PRESETS:
+            near = difflib.get_close_matches(self.preset, PRESETS, n=1)
+            hint = f"; did you mean {near[0]!r}?" if near else ""
+            raise ConfigError(f"--preset {self.preset!r}: unknown preset (one of {', '.join(PRESETS)}){hint}")
+        if self.workers < 1:
+            raise ConfigError(f"--workers must be >= 1, got {self.workers}")
+        if self.batch_size < 1:
+            raise ConfigError(f"--batch-size must be >= 1, got {self.batch_size}")
+        if self.redetect_every < 1:
+            raise ConfigError(f"--redetect-every must be >= 1, got {self.redetect_every}")
+        if not 0.0 <= self.tau <= 1.0:
+            raise ConfigError(f"--tau must be within [0, 1], got {self.tau}")
+        if self.dilation < 0:
+            raise ConfigError(f"--dilation must be >= 0, got {self.dilation}")
+        for name in ("box_threshold", "text_threshold"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ConfigError(
+                    f"--{name.replace('_', '-')} must be within [0, 1], got {getattr(self, name)}"
+                )
+
+    @property
+    def step_cache_dir(self) -> Path:
+        return self.step_cache if self.step_cache is not None else self.out / "step_cache"
+
+    @property
+    def tiny_models_dir(self) -> Path:
+        return self.models_dir if self.models_dir is not None else default_models_dir()
+
+    def replace(self, **changes: Any) -> AnnotateConfig:
+        return dataclasses.replace(self, **changes)
+
+    def to_json_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["episodes"] = str(self.episodes)
+        d["shard"] = str(self.shard)
+        return {k: (str(v) if isinstance(v, Path) else v) for k, v in d.items()}

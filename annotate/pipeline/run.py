@@ -1,0 +1,296 @@
+"""`run(config)`: one `sam3d annotate` invocation, from the dataset to a verified store and its summary.
+
+1. Check the output folder (a new folder, a store to resume, or `--overwrite`), open the dataset
+   (converting a bag / MCAP / CALVIN input once into `DIR/dataset`), select the episodes.
+2. `--dry-run`: print the estimate and stop; nothing is written.
+3. Build the steps (models loaded once), write or check the manifest, repair the journal after a kill.
+4. Annotate what the journal does not list as done (this shard's part), each episode written atomically
+   and journalled by this process alone.
+5. Once every planned episode is done, rewrite the journal canonically (so a store finished after kills,
+   by shards or by Ray workers is byte-identical to an uninterrupted run), verify, write the summary.
+"""
+
+from __future__ import annotations
+
+import json
+import pickle
+import shutil
+import time
+from pathlib import Path
+from typing import Any
+
+from annotate.pipeline import journal
+from annotate.pipeline.config import AnnotateConfig, ConfigError
+from annotate.pipeline.dataset import CONVERSION_KEY, ensure_lerobot, open_view
+from annotate.pipeline.summary import SUMMARY, Progress, RunTotals, build_summary, format_summary, record_path
+from schemas import layout
+from schemas.manifest import Manifest, StudentGrid, TokenPackSpec
+from schemas.store import StoreError, StoreWriter, atomic_write, read_manifest
+
+# What an annotate run may find in its output folder besides the store's own files.
+WORKING = {
+    "step_cache",
+    "annotate",
+    "inspect",
+    layout.DATASET_DIR,
+    journal.LOCK_FILE,
+    CONVERSION_KEY,
+    SUMMARY,
+}
+STORE_FILES = {layout.MANIFEST, layout.JOURNAL, "subtasks", "frames", "tokens"}
+
+
+class OutputError(ValueError):
+    """The output folder cannot take this run (not a store, another run's settings); says what to do."""
+
+
+def _check_out(out: Path, overwrite: bool) -> None:
+    if out.exists() and not out.is_dir():
+        raise OutputError(f"--out {out}: is a file, not a folder")
+    if not out.exists():
+        return
+    names = {p.name for p in out.iterdir()}
+    foreign = sorted(names - WORKING - STORE_FILES)
+    if foreign:
+        raise OutputError(
+            f"--out {out}: the folder holds files that are not a feature store's ({', '.join(foreign[:5])}"
+            f"{' ...' if len(foreign) > 5 else ''}); give a new or empty folder, or an existing store"
+        )
+    if layout.MANIFEST not in names and names & (STORE_FILES - {layout.MANIFEST}) and not overwrite:
+        raise OutputError(
+            f"--out {out}: episode files or a journal without a manifest.json (a store whose manifest was "
+            "deleted?); pass --overwrite to start it afresh"
+        )
+
+
+def _clear_store(out: Path) -> None:
+    """--overwrite: remove the store (journal first, so a kill part-way never leaves finished-looking
+    episodes); the step cache and a converted dataset are kept and reused where their keys still match."""
+    for name in (layout.JOURNAL, layout.MANIFEST, SUMMARY):
+        (out / name).unlink(missing_ok=True)
+    for name in ("subtasks", "frames", "tokens", "annotate"):
+        shutil.rmtree(out / name, ignore_errors=True)
+
+
+def _manifest(cfg: AnnotateConfig, view, selection, cameras, steps, grid) -> Manifest:
+    from importlib.metadata import version
+
+    from annotate.pipeline.build import token_rule
+
+    teacher = steps[-1]
+    return Manifest(
+        package_version=version("sam3d-vla"),
+        source=view.source,
+        fps=view.fps,
+        episodes=selection,
+        cameras=list(cameras),
+        student_grid=grid,
+        teacher=teacher.spec(),
+        token_mask=token_rule(cfg),
+        token_pack=TokenPackSpec(dtype=cfg.token_dtype, per_token_scale=cfg.token_dtype == "int8"),
+        steps=[s.record() for s in steps],
+    )
+
+
+def _open_writer(out: Path, manifest: Manifest) -> StoreWriter:
+    """Create the store, or reopen it to resume. A store made for a different set of episodes but the same
+    settings is extended (its planned episodes become the union); any other difference is an error."""
+    path = out / layout.MANIFEST
+    if path.exists():
+        old = read_manifest(out)
+        a, b = old.model_dump(mode="json"), manifest.model_dump(mode="json")
+        if {k: v for k, v in a.items() if k not in ("created", "episodes")} == {
+            k: v for k, v in b.items() if k not in ("created", "episodes")
+        } and old.episodes != manifest.episodes:
+            merged = old.model_copy(update={"episodes": sorted(set(old.episodes) | set(manifest.episodes))})
+            atomic_write(path, merged.to_json().encode())
+        try:
+            return StoreWriter.create(
+                out, manifest.model_copy(update={"episodes": read_manifest(out).episodes})
+            )
+        except StoreError as e:
+            raise OutputError(
+                f"{e}. The store in --out was made with other settings: pass --overwrite to rebuild it "
+                "(unchanged steps are reused from the step cache), or choose another --out"
+            ) from None
+    return StoreWriter.create(out, manifest)
+
+
+def run(cfg: AnnotateConfig, echo=print) -> dict[str, Any]:
+    """Annotate `cfg.dataset` into `cfg.out`; returns the summary (or, with dry_run, the estimate)."""
+    out = Path(cfg.out)
+    _check_out(out, cfg.overwrite)
+    root, repo_id, kind, ds_root = ensure_lerobot(
+        cfg.dataset, out, cfg.mapping, convert=not cfg.dry_run, echo=echo
+    )
+    if root is None and repo_id is None:  # a dry run over a bag / MCAP not converted yet
+        return _dry_run_unconverted(cfg, echo)
+    view = open_view(
+        root, repo_id, kind, ds_root, str(Path(cfg.dataset).resolve()) if repo_id is None else cfg.dataset
+    )
+    selection = cfg.episodes.select(
+        sorted(view.episodes), view.source.path or view.source.repo_id or cfg.dataset
+    )
+    cameras = tuple(cfg.cameras) if cfg.cameras else view.cameras
+    unknown = [c for c in cameras if c not in view.cameras]
+    if unknown:
+        raise ConfigError(
+            f"--camera {unknown[0]}: not a camera of {view.root} (cameras: {', '.join(view.cameras)})"
+        )
+    mine = cfg.shard.select(selection)
+    grid = StudentGrid()
+
+    if cfg.dry_run:
+        from annotate.pipeline.dryrun import estimate, format_estimate
+
+        coverage, meta_bytes = _measured_density(out)
+        dim = 1024 if cfg.preset != "tiny" else 128
+        est = estimate(
+            view,
+            mine,
+            cameras,
+            cfg,
+            coverage,
+            meta_bytes,
+            {"float16": 2, "float32": 4, "int8": 1.03}[cfg.token_dtype],
+            dim,
+        )
+        echo(format_estimate(est, cfg.preset))
+        return est
+
+    from annotate.pipeline.build import build_steps, model_paths
+
+    if cfg.overwrite and (out / layout.MANIFEST).exists():
+        echo(f"--overwrite: removing the store in {out} (the step cache is kept)")
+        _clear_store(out)
+    paths = model_paths(cfg)
+    ray_mode = cfg.executor == "ray"
+    # The driver needs the steps' records (weight hashes, teacher spec) for the manifest; in Ray mode the
+    # actors load their own copies on their devices, the driver's stays on the CPU.
+    steps = build_steps(cfg.replace(device="cpu") if ray_mode else cfg, paths, grid)
+    manifest = _manifest(cfg, view, selection, cameras, steps, grid)
+    out.mkdir(parents=True, exist_ok=True)
+    with journal.journal_lock(out):
+        if journal.repair(out):
+            echo(f"{out / layout.JOURNAL}: dropped a line cut off by a killed run")
+        writer = _open_writer(out, manifest)
+    planned = list(writer.manifest.episodes)
+    done_before = set(writer.done)
+    todo = [e for e in mine if e not in done_before]
+    if len(todo) < len(mine):
+        echo(f"resuming: {len(mine) - len(todo)} of {len(mine)} episodes already done, {len(todo)} to go")
+
+    totals = RunTotals()
+
+    def on_start(e: int) -> None:
+        with journal.journal_lock(out):
+            writer.begin_episode(e)
+
+    def on_result(result) -> None:
+        t0 = time.perf_counter()
+        atomic_write(
+            record_path(out, result.episode_index),
+            (json.dumps(result.record, sort_keys=True) + "\n").encode(),
+        )
+        with journal.journal_lock(out):
+            writer.write_episode(result.subtasks, result.rows, result.tokens)
+        totals.add(result, time.perf_counter() - t0)
+        progress.update(totals)
+
+    with Progress(len(todo), enabled=cfg.progress) as progress:
+        if ray_mode:
+            from annotate.pipeline.executors import run_ray
+
+            del steps  # the actors hold the models
+            blob = pickle.dumps((cfg, paths, view.root, view.source.fingerprint, cameras, grid))
+            run_ray(blob, todo, on_start, on_result, workers=cfg.workers, gpus_per_worker=cfg.gpus_per_worker)
+        else:
+            from annotate.pipeline.annotator import EpisodeAnnotator
+            from annotate.pipeline.cache import StepCache
+            from annotate.pipeline.executors import run_local
+
+            annotator = EpisodeAnnotator(
+                steps, StepCache(cfg.step_cache_dir), view.source.fingerprint, cameras
+            )
+            run_local(annotator, view.root, todo, on_start, on_result)
+
+    return finish(cfg, out, selection, planned, totals, echo)
+
+
+def finish(
+    cfg: AnnotateConfig, out: Path, selection: list[int], planned: list[int], totals: RunTotals, echo
+) -> dict:
+    """Canonical journal (when complete), verify, summary."""
+    from schemas.store import done_episodes, read_journal
+    from schemas.verify import verify_store
+
+    with journal.journal_lock(out):
+        complete = journal.canonicalise(out, planned)
+        if complete:
+            for tmp in out.rglob("*" + layout.TMP_SUFFIX):
+                if "step_cache" not in tmp.parts:
+                    tmp.unlink(missing_ok=True)
+    report = verify_store(out)
+    for p in report.problems:
+        echo(str(p))
+    done = set(done_episodes(read_journal(out)[0]))
+    summary = build_summary(
+        out,
+        selection,
+        done,
+        totals,
+        {"verify": report.exit_code, "complete": complete, "config": cfg.to_json_dict()},
+    )
+    atomic_write(out / SUMMARY, (json.dumps(summary, indent=1) + "\n").encode())
+    echo(format_summary(summary))
+    verdict = {0: "complete", 3: "incomplete (resumable)", 1: "CORRUPT"}[report.exit_code]
+    echo(f"sam3d verify {out}: {verdict} ({report.episodes_done}/{report.episodes_planned} episodes)")
+    return summary
+
+
+def _measured_density(out: Path) -> tuple[float, float]:
+    """(object-token coverage of the grid, metadata bytes per camera-frame) from an existing store's
+    finished episodes, else the defaults (10 %: about what LIBERO's cameras give; 120 bytes)."""
+    try:
+        from schemas.store import done_episodes, read_journal
+
+        done = done_episodes(read_journal(out)[0])
+        manifest = read_manifest(out)
+    except (StoreError, ValueError, OSError):
+        return 0.10, 120.0
+    rows = sum(e.rows for e in done.values())
+    if not rows:
+        return 0.10, 120.0
+    tokens = sum(e.tokens for e in done.values())
+    frames_bytes = sum((out / layout.episode_path("frames", e)).stat().st_size for e in done)
+    return tokens / (rows * manifest.student_grid.tokens_per_camera), frames_bytes / rows
+
+
+def _dry_run_unconverted(cfg: AnnotateConfig, echo) -> dict:
+    """--dry-run over a bag / MCAP / CALVIN input: count episodes and frames through ingest's reader
+    (time sync, no image decode) instead of converting."""
+    from annotate.pipeline.dataset import DatasetView, EpisodeInfo
+    from annotate.pipeline.dryrun import estimate, format_estimate
+    from annotate.sources import open_source
+
+    src = open_source(cfg.dataset, cfg.mapping)
+    episodes, cams, fps, start = {}, (), 0.0, 0
+    for i, ep in enumerate(src.episodes()):
+        episodes[i] = EpisodeInfo(i, ep.length, start, ep.instruction)
+        start += ep.length
+        cams, fps = ep.camera_keys, ep.fps
+    view = DatasetView(Path(cfg.dataset), None, None, fps, tuple(cams), episodes, {})  # type: ignore[arg-type]
+    selection = cfg.episodes.select(sorted(episodes), cfg.dataset)
+    cameras = tuple(cfg.cameras) if cfg.cameras else view.cameras
+    est = estimate(
+        view,
+        cfg.shard.select(selection),
+        cameras,
+        cfg,
+        0.10,
+        120.0,
+        {"float16": 2, "float32": 4, "int8": 1.03}[cfg.token_dtype],
+        1024 if cfg.preset != "tiny" else 128,
+    )
+    echo(format_estimate(est, cfg.preset))
+    return est

@@ -1,0 +1,167 @@
+"""The run's progress display (per-stage rates, ETA) and `annotate_summary.json`.
+
+Counts (`episodes`, `frames`, `camera_frames`, `calls`, `frames_without_target`, `mean_mask_area`) cover
+the store's finished episodes of the run's selection and come from the per-episode records
+(`DIR/annotate/chunk-*/episode_*.json`): `calls` are the model invocations it took to produce them, the
+same whether an output was computed in this run or reused from the step cache, so the figure matches a
+`--dry-run` estimate. `seconds` are this run's wall seconds per stage (`decode`, `llm`, `detector`,
+`segmenter`, `teacher`, `write`), `run` what this invocation did.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from annotate.pipeline.steps import KINDS
+from schemas.layout import chunk_of
+
+RECORDS_DIR = "annotate"
+SUMMARY = "annotate_summary.json"
+STAGES = ("decode", *KINDS, "write")
+
+
+def record_path(root: Path, episode: int) -> Path:
+    return Path(root) / RECORDS_DIR / f"chunk-{chunk_of(episode):03d}" / f"episode_{episode:06d}.json"
+
+
+def read_records(root: Path, episodes) -> dict[int, dict]:
+    out = {}
+    for e in episodes:
+        try:
+            out[e] = json.loads(record_path(root, e).read_text())
+        except (OSError, ValueError):
+            continue
+    return out
+
+
+def store_bytes(root: Path) -> int:
+    """Bytes of the store proper (manifest, journal, episode files, converted dataset); the step cache
+    and the annotate records are working state, not part of what train/ reads."""
+    total = 0
+    for dirpath, dirnames, filenames in os.walk(root):
+        rel = Path(dirpath).relative_to(root)
+        if rel.parts and rel.parts[0] in ("step_cache", RECORDS_DIR, "inspect"):
+            dirnames[:] = []
+            continue
+        total += sum((Path(dirpath) / f).stat().st_size for f in filenames if not f.endswith(".tmp"))
+    return total
+
+
+@dataclass
+class RunTotals:
+    """What this invocation did, accumulated as results arrive."""
+
+    started: float = field(default_factory=time.perf_counter)
+    episodes: int = 0
+    camera_frames: int = 0
+    seconds: dict[str, float] = field(default_factory=lambda: dict.fromkeys((*STAGES, "wait"), 0.0))
+    frames_by_stage: dict[str, int] = field(default_factory=lambda: dict.fromkeys(STAGES, 0))
+    cache_hits: dict[str, int] = field(default_factory=dict)
+
+    def add(self, result, write_seconds: float) -> None:
+        self.episodes += 1
+        n = len(result.rows)
+        self.camera_frames += n
+        for k, v in result.seconds.items():
+            self.seconds[k] = self.seconds.get(k, 0.0) + v
+        self.seconds["write"] += write_seconds
+        for k in STAGES:
+            if k in ("decode", "write") or result.record["calls"].get(k, 0):
+                self.frames_by_stage[k] += n
+        for step, hit in result.cache_hits.items():
+            self.cache_hits[step] = self.cache_hits.get(step, 0) + int(hit)
+
+    def rates(self) -> dict[str, float]:
+        """camera-frames per second of each stage (its own time, not the wall)."""
+        return {k: self.frames_by_stage[k] / s for k in STAGES if (s := self.seconds.get(k, 0.0)) > 0}
+
+
+def build_summary(
+    root: Path, selection: list[int], done: set[int], totals: RunTotals, extra: dict
+) -> dict[str, Any]:
+    recs = read_records(root, [e for e in selection if e in done])
+    calls = dict.fromkeys(KINDS, 0)
+    masks, area = 0, 0.0
+    for r in recs.values():
+        for k in KINDS:
+            calls[k] += int(r["calls"].get(k, 0))
+        masks += r["masks"]
+        area += r["mask_area_sum"]
+    wall = time.perf_counter() - totals.started
+    return {
+        "episodes": len(recs),
+        "episodes_planned": len(selection),
+        "frames": sum(r["frames"] for r in recs.values()),
+        "camera_frames": sum(r["camera_frames"] for r in recs.values()),
+        "calls": calls,
+        "seconds": {k: round(totals.seconds.get(k, 0.0), 4) for k in STAGES} | {"wall": round(wall, 4)},
+        "frames_without_target": sum(r["frames_without_target"] for r in recs.values()),
+        "mean_mask_area": round(area / masks, 6) if masks else None,
+        "object_tokens": sum(r["object_tokens"] for r in recs.values()),
+        "store_bytes": store_bytes(root),
+        "run": {
+            "episodes_annotated": totals.episodes,
+            "camera_frames": totals.camera_frames,
+            "cache_hits": totals.cache_hits,
+            "rates_camera_frames_per_s": {k: round(v, 2) for k, v in totals.rates().items()},
+            "wait_for_decode_s": round(totals.seconds.get("wait", 0.0), 4),
+        },
+    } | extra
+
+
+def format_summary(s: dict[str, Any]) -> str:
+    sec = s["seconds"]
+    lines = [
+        f"episodes {s['episodes']}/{s['episodes_planned']}  frames {s['frames']}  camera-frames {s['camera_frames']}  "
+        f"without target {s['frames_without_target']}  mean mask area "
+        + ("-" if s["mean_mask_area"] is None else f"{100 * s['mean_mask_area']:.2f} %"),
+        "calls  " + "  ".join(f"{k} {v}" for k, v in s["calls"].items()),
+        "seconds  " + "  ".join(f"{k} {v:.2f}" for k, v in sec.items()),
+        f"store {s['store_bytes'] / 1e6:.2f} MB, {s['object_tokens']} object tokens; this run annotated "
+        f"{s['run']['episodes_annotated']} episode(s)",
+    ]
+    return "\n".join(lines)
+
+
+class Progress:
+    """A rich progress display: episodes with ETA, and each stage's rate in camera-frames/s."""
+
+    def __init__(self, total: int, enabled: bool = True):
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            TextColumn,
+            TimeElapsedColumn,
+            TimeRemainingColumn,
+        )
+        from rich.progress import Progress as RichProgress
+
+        self.bar = RichProgress(
+            TextColumn("{task.description}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TimeElapsedColumn(),
+            TextColumn("eta"),
+            TimeRemainingColumn(),
+            TextColumn("{task.fields[rates]}"),
+            disable=not enabled,
+            transient=False,
+        )
+        self.task = self.bar.add_task("episodes", total=total, rates="")
+
+    def __enter__(self) -> Progress:
+        self.bar.__enter__()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.bar.__exit__(*exc)
+
+    def update(self, totals: RunTotals) -> None:
+        rates = totals.rates()
+        text = "  ".join(f"{k} {v:.1f}/s" for k, v in rates.items())
+        self.bar.update(self.task, completed=totals.episodes, rates=text)
