@@ -75,6 +75,42 @@ def dequantize_int8(q: np.ndarray, scale: np.ndarray) -> np.ndarray:
     return q.astype(np.float32) * np.asarray(scale, dtype=np.float32)[:, None]
 
 
+# An int8 pack is accepted only while it moves the alignment loss by at most this much (relative).
+INT8_MAX_LOSS_ERROR = 1e-3
+# A trained student's per-token loss (squared distance of unit vectors) for the second check below:
+# 0.1 is cos ~0.95. Quantisation adds a floor of about |noise|^2 to the loss, so the relative error grows
+# as a student gets closer than that.
+INT8_CHECK_NEAR_LOSS = 0.1
+
+
+def _unit(x: np.ndarray) -> np.ndarray:
+    return x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-12)
+
+
+def int8_loss_error(tokens: np.ndarray, seed: int = 0x5EED) -> float:
+    """Relative change of the alignment loss (`train.losses.masked_normalized_mse`, the mean over tokens of
+    ||n(s) - n(t)||^2) when the `K D` targets are stored as int8 rather than exactly; the worse of two
+    students: random features (N(0, 1), the parity criterion) and one near the targets (per-token loss
+    `INT8_CHECK_NEAR_LOSS`). 0 for an empty pack."""
+    t = np.asarray(tokens, dtype=np.float64)
+    if t.ndim != 2:
+        raise ValueError(f"tokens must be K x D, got shape {t.shape}")
+    if t.shape[0] == 0:
+        return 0.0
+    q = dequantize_int8(*quantize_int8(tokens)).astype(np.float64)
+    nt, nq = _unit(t), _unit(q)
+    rng = np.random.default_rng(seed)
+    k, d = t.shape
+    students = (rng.normal(size=(k, d)), nt + np.sqrt(INT8_CHECK_NEAR_LOSS / d) * rng.normal(size=(k, d)))
+    worst = 0.0
+    for s in students:
+        ns = _unit(s)
+        exact = ((ns - nt) ** 2).sum(1).mean()
+        quant = ((ns - nq) ** 2).sum(1).mean()
+        worst = max(worst, abs(quant - exact) / max(exact, 1e-12))
+    return float(worst)
+
+
 def pack_tokens(tokens: np.ndarray, dtype: str) -> dict[str, np.ndarray]:
     """`K D` float targets -> the tensors of a token pack for `dtype` (float16, float32 or int8)."""
     tokens = np.asarray(tokens)

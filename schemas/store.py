@@ -146,12 +146,22 @@ class StoreWriter:
             raise StoreError(f"episode {ep} is not among the manifest's planned episodes")
         table, tokens = self._assemble(subtasks, rows, row_tokens)
         files = layout.episode_files(ep)
+        metadata = {"episode_index": str(ep), "dim": str(self.manifest.teacher.dim)}
+        if self.manifest.token_pack.dtype == "int8":
+            # int8 is lossy: accepted only while the alignment loss it gives stays within
+            # INT8_MAX_LOSS_ERROR of the exact targets' (checked on this episode's own tokens).
+            err = codec.int8_loss_error(tokens)
+            if err > codec.INT8_MAX_LOSS_ERROR:
+                raise StoreError(
+                    f"episode {ep}: int8 targets change the alignment loss by {err:.2e} (relative), more than "
+                    f"the {codec.INT8_MAX_LOSS_ERROR:g} allowed; write this store as float16"
+                )
+            metadata["int8_loss_error"] = f"{err:.3e}"
         blobs = {
             files["subtasks"]: (subtasks.model_dump_json(indent=1) + "\n").encode(),
             files["frames"]: _parquet_bytes(table),
             files["tokens"]: safetensors_save(
-                codec.pack_tokens(tokens, self.manifest.token_pack.dtype),
-                metadata={"episode_index": str(ep), "dim": str(self.manifest.teacher.dim)},
+                codec.pack_tokens(tokens, self.manifest.token_pack.dtype), metadata=metadata
             ),
         }
         for rel, data in blobs.items():

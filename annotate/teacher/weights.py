@@ -1,0 +1,420 @@
+"""Teacher weights: converting SAM 3D's checkpoint once, loading safetensors strictly ever after.
+
+A teacher folder holds `teacher.safetensors` (`backbone.*` in timm's layout, plus `projection.*` and
+`idx_emb` when SAM 3D's projection was kept, as separate tensors) and `teacher.json` (architecture, name,
+provenance). `convert_checkpoint` is the only code that opens a pickle, and only when told the file is
+trusted. Every load compares the file's keys and shapes with the model's: a missing, unexpected or
+misshapen tensor is an error that names it, never a partly random teacher.
+
+Layouts read:
+- SAM 3D `ss_generator.ckpt` (a Lightning pickle, weights under `state_dict`) or the same tensors as
+  `.safetensors`: `_base_models.condition_embedder.module_list.0.backbone.<hub DINOv2 names>`,
+  `...projection_nets.0.{0: LayerNorm, 1: w1/w2/w3}`, `...idx_emb`.
+- Public DINOv2 with registers: torch hub layout (`dinov2_vitl14_reg4_pretrain.pth`, a pickle) or timm's
+  (`timm/vit_large_patch14_reg4_dinov2.lvd142m` `model.safetensors`, loadable directly).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import pickle
+import re
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from annotate.teacher.arch import PRESETS, TIMM_NAMES, ProjectionArch, TeacherModel, ViTArch, llama_hidden_dim
+from schemas.store import atomic_write
+
+TEACHER_JSON = "teacher.json"
+TEACHER_WEIGHTS = "teacher.safetensors"
+FORMAT = "sam3d-vla-teacher"
+FORMAT_VERSION = 1
+
+SAM3D_PREFIX = "_base_models.condition_embedder."
+SAM3D_BACKBONE = SAM3D_PREFIX + "module_list.0.backbone."
+SAM3D_PROJECTION = SAM3D_PREFIX + "projection_nets.0."
+SAM3D_IDX_EMB = SAM3D_PREFIX + "idx_emb"
+# SAM 3D's `nn.Sequential(LayerNorm, FeedForward)` -> our `SamProjection`.
+_PROJECTION_KEYS = {
+    "0.weight": "norm.weight",
+    "0.bias": "norm.bias",
+    "1.w1.weight": "w1.weight",
+    "1.w2.weight": "w2.weight",
+    "1.w3.weight": "w3.weight",
+}
+
+
+class TeacherError(ValueError):
+    """A teacher checkpoint or folder is unusable; the message names the file and the tensor."""
+
+    exit_code = 2
+
+
+@dataclass(frozen=True)
+class TeacherInfo:
+    """What `teacher.json` records."""
+
+    name: str
+    arch: ViTArch
+    projection: ProjectionArch | None
+    source: dict[str, Any]
+
+    def to_json(self) -> str:
+        return (
+            json.dumps(
+                {
+                    "format": FORMAT,
+                    "format_version": FORMAT_VERSION,
+                    "name": self.name,
+                    "timm_model": TIMM_NAMES.get(self.arch),
+                    "arch": self.arch.to_dict(),
+                    "projection": self.projection.to_dict() if self.projection else None,
+                    "source": self.source,
+                },
+                indent=2,
+            )
+            + "\n"
+        )
+
+    @classmethod
+    def from_json(cls, text: str, where: str) -> TeacherInfo:
+        try:
+            raw = json.loads(text)
+            if raw.get("format") != FORMAT or raw.get("format_version") != FORMAT_VERSION:
+                raise ValueError(f"not a {FORMAT} v{FORMAT_VERSION} config")
+            proj = raw.get("projection")
+            return cls(
+                name=raw["name"],
+                arch=ViTArch(**raw["arch"]),
+                projection=ProjectionArch(**proj) if proj else None,
+                source=raw.get("source", {}),
+            )
+        except (ValueError, KeyError, TypeError) as e:
+            raise TeacherError(f"{where}: bad teacher config: {e}") from e
+
+
+def sha256_file(path: Path, chunk: int = 1 << 22) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
+# ---------------------------------------------------------------------------------------------------
+# Reading checkpoints
+
+
+def read_checkpoint(path: str | Path, *, trust_pickle: bool = False) -> dict[str, torch.Tensor]:
+    """The flat tensor dict of a `.safetensors` file or a torch pickle (`.ckpt`/`.pth`/`.pt`, a Lightning
+    checkpoint's `state_dict` unwrapped). A pickle can run code when opened: refused unless `trust_pickle`."""
+    path = Path(path)
+    if not path.is_file():
+        raise TeacherError(f"{path}: no such checkpoint file")
+    if path.suffix == ".safetensors":
+        from safetensors.torch import load_file
+
+        return load_file(str(path))
+    if not trust_pickle:
+        raise TeacherError(
+            f"{path} is a pickle (a Lightning/torch checkpoint), and opening a pickle can run arbitrary code. "
+            "Only if it comes from a source you trust (e.g. facebook/sam-3d-objects), pass --trust-pickle "
+            "(trust_pickle=True); the result is written as safetensors so this happens once."
+        )
+    try:
+        # The restricted unpickler first: plain tensors load without running anything.
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError:
+        # Lightning pickles hyper-parameters and callback state (arbitrary objects); the caller vouched.
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    state = ckpt.get("state_dict", ckpt) if isinstance(ckpt, Mapping) else None
+    if not isinstance(state, Mapping):
+        raise TeacherError(f"{path}: expected a state dict (or a Lightning checkpoint with 'state_dict')")
+    return {k: v for k, v in state.items() if isinstance(v, torch.Tensor)}
+
+
+def _need(sd: Mapping[str, torch.Tensor], key: str, prefix: str, where: str) -> torch.Tensor:
+    if key not in sd:
+        raise TeacherError(f"{where}: missing tensor {prefix}{key}")
+    return sd[key]
+
+
+def infer_hub_arch(
+    hub: Mapping[str, torch.Tensor], *, num_heads: int | None, prefix: str, where: str
+) -> ViTArch:
+    """The architecture of a hub-layout DINOv2-reg state dict, from its tensor shapes. The head count is
+    not in the weights: DINOv2 uses 64-wide heads at every size, the default here."""
+    dim = _need(hub, "cls_token", prefix, where).shape[-1]
+    patch = _need(hub, "patch_embed.proj.weight", prefix, where).shape[-1]
+    n_pos = _need(hub, "pos_embed", prefix, where).shape[1] - 1  # the hub keeps a CLS position
+    grid = int(round(n_pos**0.5))
+    if grid * grid != n_pos:
+        raise TeacherError(f"{where}: {prefix}pos_embed has {n_pos} patch positions, not a square grid")
+    regs = _need(hub, "register_tokens", prefix, where).shape[1]
+    depth = 1 + max((int(m.group(1)) for k in hub if (m := re.match(r"blocks\.(\d+)\.", k))), default=-1)
+    if depth == 0:
+        raise TeacherError(f"{where}: no transformer blocks under {prefix}blocks.")
+    hidden = _need(hub, "blocks.0.mlp.fc1.weight", prefix, where).shape[0]
+    return ViTArch(
+        img_size=grid * patch,
+        patch_size=patch,
+        embed_dim=dim,
+        depth=depth,
+        num_heads=num_heads or max(1, dim // 64),
+        mlp_ratio=hidden / dim,
+        reg_tokens=regs,
+    )
+
+
+def infer_timm_arch(sd: Mapping[str, torch.Tensor], *, num_heads: int | None, where: str) -> ViTArch:
+    """The architecture of a timm-layout `vit_*_reg4_dinov2` state dict (no CLS position)."""
+    dim = _need(sd, "cls_token", "", where).shape[-1]
+    patch = _need(sd, "patch_embed.proj.weight", "", where).shape[-1]
+    n_pos = _need(sd, "pos_embed", "", where).shape[1]
+    grid = int(round(n_pos**0.5))
+    if grid * grid != n_pos:
+        raise TeacherError(
+            f"{where}: pos_embed has {n_pos} positions; a DINOv2-reg timm model has a square grid "
+            "without a CLS position"
+        )
+    regs = _need(sd, "reg_token", "", where).shape[1]
+    depth = 1 + max((int(m.group(1)) for k in sd if (m := re.match(r"blocks\.(\d+)\.", k))), default=-1)
+    hidden = _need(sd, "blocks.0.mlp.fc1.weight", "", where).shape[0]
+    return ViTArch(
+        img_size=grid * patch,
+        patch_size=patch,
+        embed_dim=dim,
+        depth=depth,
+        num_heads=num_heads or max(1, dim // 64),
+        mlp_ratio=hidden / dim,
+        reg_tokens=regs,
+    )
+
+
+def hub_to_timm(
+    hub: Mapping[str, torch.Tensor], backbone: torch.nn.Module, *, prefix: str, where: str
+) -> dict:
+    """Hub DINOv2-reg names -> timm's, through timm's own `checkpoint_filter_fn` (drops `mask_token`, folds the
+    CLS position into `cls_token`, renames `register_tokens`). Keys and shapes are checked first, so the
+    filter's silent resampling of mismatched grids never happens."""
+    from timm.models.vision_transformer import checkpoint_filter_fn
+
+    expected: dict[str, tuple[int, ...]] = {}
+    for k, v in backbone.state_dict().items():
+        shape = tuple(v.shape)
+        if k == "reg_token":
+            expected["register_tokens"] = shape
+        elif k == "pos_embed":
+            expected[k] = (shape[0], shape[1] + 1, shape[2])
+        else:
+            expected[k] = shape
+    expected["mask_token"] = (1, expected["cls_token"][-1])
+    _check_keys(dict(hub), expected, prefix, where)
+    return checkpoint_filter_fn(dict(hub), backbone)
+
+
+def _check_keys(
+    sd: Mapping[str, Any], expected: Mapping[str, tuple[int, ...]], prefix: str, where: str
+) -> None:
+    """Raise naming every missing, unexpected or misshapen tensor of `sd` (values: tensors)."""
+    missing = sorted(set(expected) - set(sd))
+    unexpected = sorted(set(sd) - set(expected))
+    problems = []
+    if missing:
+        problems.append(
+            "missing " + ", ".join(prefix + k for k in missing[:8]) + (" ..." if len(missing) > 8 else "")
+        )
+    if unexpected:
+        problems.append(
+            "unexpected "
+            + ", ".join(prefix + k for k in unexpected[:8])
+            + (" ..." if len(unexpected) > 8 else "")
+        )
+    for k in sorted(set(sd) & set(expected)):
+        shape = tuple(sd[k].shape)
+        if shape != tuple(expected[k]):
+            problems.append(f"{prefix}{k} has shape {shape}, expected {tuple(expected[k])}")
+    if problems:
+        raise TeacherError(f"{where}: " + "; ".join(problems))
+
+
+# ---------------------------------------------------------------------------------------------------
+# Conversion
+
+
+def convert_checkpoint(
+    checkpoint: str | Path,
+    out: str | Path,
+    *,
+    source: str = "sam3d",
+    trust_pickle: bool = False,
+    projection: bool = True,
+    num_heads: int | None = None,
+    name: str | None = None,
+    overwrite: bool = False,
+) -> Path:
+    """Convert SAM 3D's `ss_generator.ckpt` (`source="sam3d"`) or a public DINOv2-reg checkpoint
+    (`source="dinov2"`, hub or timm layout) into a teacher folder `out`; returns `out`."""
+    checkpoint, out = Path(checkpoint), Path(out)
+    if (out / TEACHER_WEIGHTS).exists() and not overwrite:
+        raise TeacherError(f"{out} already holds a teacher; pass --overwrite to replace it")
+    sd = read_checkpoint(checkpoint, trust_pickle=trust_pickle)
+    where = str(checkpoint)
+    proj_arch = None
+    if source == "sam3d":
+        hub = {k[len(SAM3D_BACKBONE) :]: v for k, v in sd.items() if k.startswith(SAM3D_BACKBONE)}
+        if not hub:
+            raise TeacherError(
+                f"{where}: no tensors under {SAM3D_BACKBONE}; is this SAM 3D's ss_generator.ckpt?"
+            )
+        arch = infer_hub_arch(hub, num_heads=num_heads, prefix=SAM3D_BACKBONE, where=where)
+        if projection:
+            w1 = _need(sd, SAM3D_PROJECTION + "1.w1.weight", "", where)
+            idx = _need(sd, SAM3D_IDX_EMB, "", where)
+            proj_arch = ProjectionArch(hidden_dim=w1.shape[0], idx_groups=idx.shape[0])
+        model = TeacherModel(arch, proj_arch)
+        timm_sd = hub_to_timm(hub, model.backbone, prefix=SAM3D_BACKBONE, where=where)
+        state = {"backbone." + k: v for k, v in timm_sd.items()}
+        if proj_arch is not None:
+            proj = {k[len(SAM3D_PROJECTION) :]: v for k, v in sd.items() if k.startswith(SAM3D_PROJECTION)}
+            expected = {
+                k: tuple(model.projection.state_dict()[ours].shape) for k, ours in _PROJECTION_KEYS.items()
+            }
+            _check_keys(proj, expected, SAM3D_PROJECTION, where)
+            state.update({"projection." + _PROJECTION_KEYS[k]: v for k, v in proj.items()})
+            state["idx_emb"] = sd[SAM3D_IDX_EMB]
+        default_name = "sam3d-dinov2"
+    elif source == "dinov2":
+        if "mask_token" in sd or "register_tokens" in sd:  # torch hub layout
+            arch = infer_hub_arch(sd, num_heads=num_heads, prefix="", where=where)
+            model = TeacherModel(arch)
+            state = {
+                "backbone." + k: v for k, v in hub_to_timm(sd, model.backbone, prefix="", where=where).items()
+            }
+        else:
+            arch = infer_timm_arch(sd, num_heads=num_heads, where=where)
+            state = {"backbone." + k: v for k, v in sd.items()}
+        default_name = "dinov2"
+    else:
+        raise TeacherError(f"unknown checkpoint source {source!r} (sam3d or dinov2)")
+    info = TeacherInfo(
+        name=name or f"{default_name}-{_arch_tag(arch)}",
+        arch=arch,
+        projection=proj_arch,
+        source={
+            "kind": source,
+            "file": checkpoint.name,
+            "sha256": sha256_file(checkpoint),
+            "prefix": SAM3D_BACKBONE if source == "sam3d" else "",
+        },
+    )
+    save_teacher(state, info, out)
+    load_teacher_model(out)  # a folder that does not load back strictly is never left behind as good
+    return out
+
+
+def _arch_tag(arch: ViTArch) -> str:
+    for preset, a in PRESETS.items():
+        if a == arch:
+            return {"vit-l": "vitl14-reg4"}.get(preset, preset)
+    return f"d{arch.embed_dim}x{arch.depth}-p{arch.patch_size}-r{arch.reg_tokens}-{arch.img_size}"
+
+
+def save_teacher(state: Mapping[str, torch.Tensor], info: TeacherInfo, out: str | Path) -> Path:
+    """Write a teacher folder atomically: the weights first, the config last (a folder without a config
+    is not a teacher)."""
+    from safetensors.torch import save
+
+    out = Path(out)
+    tensors = {k: v.detach().to("cpu").contiguous() for k, v in state.items()}
+    atomic_write(out / TEACHER_WEIGHTS, save(tensors, metadata={"format": FORMAT, "name": info.name}))
+    atomic_write(out / TEACHER_JSON, info.to_json().encode())
+    return out
+
+
+def write_random_teacher(
+    out: str | Path, preset: str = "tiny", *, seed: int = 0, projection: bool = True, name: str | None = None
+) -> Path:
+    """A teacher folder with random weights (the real architecture; tests, the demo, timing runs). Layer
+    scales and embeddings are drawn at unit scale so every block changes the output."""
+    if preset not in PRESETS:
+        raise TeacherError(f"unknown teacher preset {preset!r}; choose from {sorted(PRESETS)}")
+    arch = PRESETS[preset]
+    proj = ProjectionArch(hidden_dim=llama_hidden_dim(arch.embed_dim)) if projection else None
+    gen = torch.Generator().manual_seed(seed)
+    model = TeacherModel(arch, proj)
+    norms = {
+        n + "." + k
+        for n, m in model.named_modules()
+        if isinstance(m, torch.nn.LayerNorm)
+        for k in ("weight", "bias")
+    }
+    with torch.no_grad():
+        for k, p in model.named_parameters():
+            if k in norms:
+                value = (1.0 if k.endswith("weight") else 0.0) + 0.1 * torch.randn(p.shape, generator=gen)
+            elif k.endswith("gamma"):
+                value = torch.rand(p.shape, generator=gen) * 0.5 + 0.25
+            elif k.endswith(("cls_token", "reg_token", "pos_embed", "idx_emb")):
+                value = 0.5 * torch.randn(p.shape, generator=gen)
+            elif p.dim() >= 2:
+                value = torch.randn(p.shape, generator=gen) / p[0].numel() ** 0.5
+            else:
+                value = 0.02 * torch.randn(p.shape, generator=gen)
+            p.copy_(value)
+    info = TeacherInfo(
+        name=name or f"random-{preset}",
+        arch=arch,
+        projection=proj,
+        source={"kind": "random", "preset": preset, "seed": seed},
+    )
+    return save_teacher(model.state_dict(), info, out)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Loading
+
+
+def load_teacher_model(path: str | Path) -> tuple[TeacherModel, TeacherInfo, str]:
+    """(model on CPU in eval mode, its info, sha256 of the weights file) from a teacher folder, or from a bare
+    timm-layout DINOv2-reg `.safetensors` file (public DINOv2, no projection). Strict: every tensor of the
+    model must be in the file with its shape, and nothing else."""
+    from safetensors.torch import load_file
+
+    path = Path(path)
+    if path.is_dir():
+        weights, cfg = path / TEACHER_WEIGHTS, path / TEACHER_JSON
+        if not cfg.is_file() or not weights.is_file():
+            raise TeacherError(
+                f"{path}: not a teacher folder (needs {TEACHER_JSON} and {TEACHER_WEIGHTS}); "
+                "make one with `sam3d teacher convert` or `sam3d teacher init`"
+            )
+        info = TeacherInfo.from_json(cfg.read_text(), str(cfg))
+    elif path.is_file() and path.suffix == ".safetensors":
+        weights, info = path, None
+    else:
+        raise TeacherError(f"{path}: neither a teacher folder nor a .safetensors file")
+    state = load_file(str(weights))
+    if info is None:
+        arch = infer_timm_arch(state, num_heads=None, where=str(path))
+        info = TeacherInfo(
+            name=f"dinov2-{_arch_tag(arch)}",
+            arch=arch,
+            projection=None,
+            source={"kind": "dinov2", "file": path.name},
+        )
+    model = TeacherModel(info.arch, info.projection)
+    expected = {k: tuple(v.shape) for k, v in model.state_dict().items()}
+    if not path.is_dir():  # a bare timm file holds the backbone alone, unprefixed
+        expected = {k.removeprefix("backbone."): v for k, v in expected.items()}
+    _check_keys(state, expected, "", str(weights))
+    if not path.is_dir():
+        state = {"backbone." + k: v for k, v in state.items()}
+    model.load_state_dict(state, strict=True)
+    model.eval().requires_grad_(False)
+    return model, info, sha256_file(weights)
