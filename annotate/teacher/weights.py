@@ -254,13 +254,21 @@ def convert_checkpoint(
     source: str = "sam3d",
     trust_pickle: bool = False,
     projection: bool = True,
+    preset: str | None = None,
     num_heads: int | None = None,
     name: str | None = None,
     overwrite: bool = False,
 ) -> Path:
     """Convert SAM 3D's `ss_generator.ckpt` (`source="sam3d"`) or a public DINOv2-reg checkpoint
-    (`source="dinov2"`, hub or timm layout) into a teacher folder `out`; returns `out`."""
+    (`source="dinov2"`, hub or timm layout) into a teacher folder `out`; returns `out`.
+
+    The architecture is read off the tensor shapes, except the head count, which weights do not carry:
+    `preset` (whose shapes must then match) or `num_heads`, else DINOv2's 64-wide heads (16 for ViT-L)."""
     checkpoint, out = Path(checkpoint), Path(out)
+    if preset is not None:
+        if preset not in PRESETS:
+            raise TeacherError(f"unknown teacher preset {preset!r}; choose from {sorted(PRESETS)}")
+        num_heads = num_heads or PRESETS[preset].num_heads
     if (out / TEACHER_WEIGHTS).exists() and not overwrite:
         raise TeacherError(f"{out} already holds a teacher; pass --overwrite to replace it")
     sd = read_checkpoint(checkpoint, trust_pickle=trust_pickle)
@@ -302,6 +310,9 @@ def convert_checkpoint(
         default_name = "dinov2"
     else:
         raise TeacherError(f"unknown checkpoint source {source!r} (sam3d or dinov2)")
+    if preset is not None and arch != PRESETS[preset]:
+        raise TeacherError(f"{where}: the checkpoint's architecture {arch} is not the {preset!r} preset's "
+                           f"{PRESETS[preset]}")
     info = TeacherInfo(
         name=name or f"{default_name}-{_arch_tag(arch)}",
         arch=arch,
