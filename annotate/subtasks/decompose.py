@@ -170,7 +170,7 @@ class LLMDecomposer:
                 attempts.append(Attempt(text="", error=reason))
                 break
             try:
-                specs = parse_subtasks(comp.text, self.max_subtasks)
+                specs = parse_subtasks(comp.text, self.max_subtasks, instruction=instruction)
             except SubtaskOutputError as e:
                 reason = f"invalid answer: {e}"
                 attempts.append(

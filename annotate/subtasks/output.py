@@ -9,7 +9,7 @@ from typing import Any
 
 import jsonschema
 
-from annotate.subtasks.rules import clean_phrase
+from annotate.subtasks.rules import DETERMINERS, TOKEN_RE, clean_phrase, singular
 from schemas.records import SubtaskSpec
 
 DEFAULT_MAX_SUBTASKS = 8
@@ -72,8 +72,21 @@ def _preview(text: str, n: int = 120) -> str:
     return repr(text if len(text) <= n else text[:n] + "...")
 
 
-def parse_subtasks(text: str, max_subtasks: int = DEFAULT_MAX_SUBTASKS) -> list[SubtaskSpec]:
-    """Validate an LLM answer and return its subtasks (targets/destinations normalised like the rules')."""
+def _content_words(text: str) -> set[str]:
+    return {singular(w) for w in TOKEN_RE.findall(text.lower()) if w.isalnum() and w not in DETERMINERS}
+
+
+def _grounded(phrase: str, instruction_words: set[str]) -> bool:
+    words = _content_words(phrase) - {"of", "and"}
+    return bool(words & instruction_words)
+
+
+def parse_subtasks(
+    text: str, max_subtasks: int = DEFAULT_MAX_SUBTASKS, instruction: str | None = None
+) -> list[SubtaskSpec]:
+    """Validate an LLM answer and return its subtasks (targets/destinations normalised like the rules').
+    With `instruction`, every target and destination must share a word with it: a detector is prompted
+    with these phrases, so an object the instruction never names is a hallucination, not a target."""
     value = _extract_json(text)
     validator = jsonschema.Draft202012Validator(subtasks_json_schema(max_subtasks))
     errors = sorted(validator.iter_errors(value), key=lambda e: list(e.absolute_path))
@@ -97,5 +110,12 @@ def parse_subtasks(text: str, max_subtasks: int = DEFAULT_MAX_SUBTASKS) -> list[
         text_i = " ".join(item["text"].split())
         if not text_i:
             raise SubtaskOutputError(f"subtask {i}: empty text")
+        if instruction is not None:
+            words = _content_words(instruction)
+            for role, phrase in (("target", target), ("destination", dest)):
+                if phrase is not None and not _grounded(phrase, words):
+                    raise SubtaskOutputError(
+                        f"subtask {i}: {role} {phrase!r} is not named in the instruction"
+                    )
         specs.append(SubtaskSpec(text=text_i, target=target, destination=dest))
     return specs

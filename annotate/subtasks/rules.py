@@ -175,7 +175,7 @@ _PREPS: list[tuple[tuple[str, ...], str]] = sorted(
 )
 _MOTION_PREPS = {("into",), ("onto",), ("on", "to"), ("in", "to"), ("to",), ("toward",), ("towards",)}
 _STOP_AFTER = {"so", "until", "without", "while", "before", "when", "because", "if", "unless", "as"}
-_TOKEN_RE = re.compile(r"[a-z0-9]+(?:['\-][a-z0-9]+)*|[,;.:!?]")
+TOKEN_RE = re.compile(r"[a-z0-9]+(?:['\-][a-z0-9]+)*|[,;.:!?]")
 
 
 def _match_prep(tokens: list[str], i: int) -> tuple[tuple[str, ...], str] | None:
@@ -251,7 +251,7 @@ def _is_direction(words: list[str]) -> bool:
     return not content or all(w in DIRECTION_WORDS for w in content)
 
 
-def _singular(word: str) -> str:
+def singular(word: str) -> str:
     irregular = {"knives": "knife", "leaves": "leaf", "loaves": "loaf", "mice": "mouse", "feet": "foot"}
     if word in irregular:
         return irregular[word]
@@ -390,7 +390,7 @@ def _split_objects(obj: list[str]) -> tuple[list[list[str]], bool]:
             k = words.index("and")
             return [words[:k], words[k + 1 :]], False
         # "both moka pots": two of the same kind, in the singular.
-        return [words[:-1] + [_singular(words[-1])]] * 2, True
+        return [words[:-1] + [singular(words[-1])]] * 2, True
     parts: list[list[str]] = [[]]
     for k, w in enumerate(words):
         nxt = words[k + 1] if k + 1 < len(words) else ""
@@ -451,7 +451,7 @@ def _text(verb: list[str], obj: str, clause: _Clause, dest_override: str | None 
 
 def decompose_rules(instruction: str) -> list[SubtaskSpec]:
     """Split `instruction` into ordered subtasks with the rules (see the module docstring)."""
-    tokens = _TOKEN_RE.findall(instruction.lower())
+    tokens = TOKEN_RE.findall(instruction.lower())
     if not tokens:
         raise RuleParseError(f"instruction {instruction!r} has no words")
     items: list[_Item] = []

@@ -144,15 +144,15 @@ CHAT_TEMPLATE = (
 @dataclass(frozen=True)
 class TinyLMs:
     random_path: Path  # random weights: its answers are garbage (the untrusted-output path)
-    trained_path: Path  # the same architecture trained here to answer `instruction`
+    trained_path: Path  # the same weights with an output head fitted to answer `instruction`
     instruction: str = TRAINED_INSTRUCTION
 
 
 @pytest.fixture(scope="session")
 def tiny_lms(tmp_path_factory) -> TinyLMs:
-    """A byte-level BPE tokenizer with a chat template and two 2-layer LlamaForCausalLM checkpoints, saved
-    with save_pretrained and loaded back by path like a user's model. The trained one is fitted for ~100
-    Adam steps on one (prompt, answer) pair so greedy generation emits a valid answer: it proves the whole
+    """A byte-level BPE tokenizer with a chat template and two 1-layer LlamaForCausalLM checkpoints, saved
+    with save_pretrained and loaded back by path like a user's model. In the "trained" one the output head
+    is fitted to one (prompt, answer) pair so greedy generation emits a valid answer: it proves the whole
     prompt -> chat template -> generate -> decode -> validate path with a real model class."""
     import torch
     from tokenizers import Tokenizer, decoders, models, pre_tokenizers, trainers
@@ -179,14 +179,14 @@ def tiny_lms(tmp_path_factory) -> TinyLMs:
         vocab_size=len(tok),
         hidden_size=64,
         intermediate_size=128,
-        num_hidden_layers=2,
-        num_attention_heads=4,
-        num_key_value_heads=2,
+        num_hidden_layers=1,
+        num_attention_heads=2,
+        num_key_value_heads=1,
         max_position_embeddings=1024,
         bos_token_id=tok.bos_token_id,
         eos_token_id=tok.eos_token_id,
         pad_token_id=tok.pad_token_id,
-        tie_word_embeddings=True,
+        tie_word_embeddings=False,
     )
     root = tmp_path_factory.mktemp("tiny_lms")
     torch.manual_seed(0)
@@ -200,16 +200,15 @@ def tiny_lms(tmp_path_factory) -> TinyLMs:
     p_ids = tok(text, add_special_tokens=False)["input_ids"]
     a_ids = tok(TRAINED_ANSWER, add_special_tokens=False)["input_ids"] + [tok.eos_token_id]
     ids = torch.tensor([p_ids + a_ids])
-    labels = ids.clone()
-    labels[0, : len(p_ids)] = -100
-    opt = torch.optim.Adam(model.parameters(), lr=1e-2)
-    for _ in range(300):
-        loss = model(input_ids=ids, labels=labels).loss
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        if loss.item() < 0.01:
-            break
+    # Fit only the output head, in closed form: the frozen random body maps each answer position to a
+    # hidden state (64-d, in general position), and least squares makes the head score the next answer
+    # token 10 and every other token 0 there. Greedy decoding then replays the answer exactly (its inputs
+    # are the same tokens), at the cost of one forward pass instead of a training loop.
+    with torch.no_grad():
+        hidden = model.model(input_ids=ids).last_hidden_state[0, len(p_ids) - 1 : -1]  # (A, D)
+        target = torch.zeros(len(a_ids), cfg.vocab_size)
+        target[torch.arange(len(a_ids)), torch.tensor(a_ids)] = 10.0
+        model.lm_head.weight.copy_((torch.linalg.pinv(hidden) @ target).T)
     model.save_pretrained(root / "trained")
     tok.save_pretrained(root / "trained")
     return TinyLMs(random_path=root / "random", trained_path=root / "trained")

@@ -172,7 +172,12 @@ def test_cache_one_call_per_instruction(chat_server, tmp_path):
     from annotate.subtasks.prompt import Prompt, load_prompt
     from annotate.subtasks.step import EpisodeInput, SubtaskStep
 
-    instructions = ["put the red cube in the blue bowl", "open the drawer", INSTRUCTION]
+    # The server always answers the stove/moka pot decomposition: instructions that name those objects.
+    instructions = [
+        "put the moka pot on the stove",
+        "switch the stove on, then put the moka pot on it",
+        INSTRUCTION,
+    ]
     episodes = [EpisodeInput(i, instructions[i % 3], None, None, 10) for i in range(12)]
     cache = SubtaskCache(tmp_path / "cache")
     for _ in range(2):

@@ -68,3 +68,15 @@ def test_prompt_is_packaged_versioned_and_fills_the_instruction():
     assert msgs[1]["content"].startswith("Instruction: open the drawer")
     with pytest.raises(ValueError, match="unknown prompt 'nope'; packaged prompts: \\['decompose-v1'\\]"):
         load_prompt("nope")
+
+
+def test_phrases_the_instruction_never_names_are_rejected():
+    instruction = "put both moka pots on the stove"
+    ok = parse_subtasks(
+        _answer(("put a moka pot on the stove", "moka pot", "stove")), instruction=instruction
+    )
+    assert ok[0].target == "moka pot"  # "pots" -> "pot" is the same word
+    with pytest.raises(SubtaskOutputError, match="target 'robot arm' is not named in the instruction"):
+        parse_subtasks(_answer(("move the arm", "robot arm", "stove")), instruction=instruction)
+    with pytest.raises(SubtaskOutputError, match="destination 'kitchen table' is not named"):
+        parse_subtasks(_answer(("put it down", "moka pot", "kitchen table")), instruction=instruction)

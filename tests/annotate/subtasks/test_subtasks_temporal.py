@@ -195,3 +195,28 @@ def test_helpers():
         frame_subtask_index([(0, 3)], 10)
     with pytest.raises(ValueError, match="boundary"):
         AssignmentConfig(boundary=1.5)
+
+
+def test_step_pickles_and_memoises_per_instruction():
+    import pickle
+
+    from annotate.subtasks.decompose import RuleDecomposer, decompose_many
+
+    calls = []
+
+    class Counting(RuleDecomposer):
+        def decompose(self, instruction):
+            calls.append(instruction)
+            return super().decompose(instruction)
+
+    step = SubtaskStep(decomposer=Counting())
+    for i in range(6):
+        step.run(EpisodeInput(i, ["open the drawer", "close the drawer"][i % 2], None, None, 5))
+    assert calls == ["open the drawer", "close the drawer"]
+    plain = SubtaskStep()
+    plain.run(EpisodeInput(0, "open the drawer", None, None, 5))
+    clone = pickle.loads(pickle.dumps(plain))  # Ray/multiprocessing workers get the config, not the memo
+    assert clone == plain and clone._memo == {} and len(plain._memo) == 1
+    assert plain.config()["decomposer"] == {"backend": "rules", "rules_version": "1"}
+    out = decompose_many(RuleDecomposer(), ["open the drawer", " open the drawer", "close it now"][:2])
+    assert list(out) == ["open the drawer"]
