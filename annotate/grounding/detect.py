@@ -14,7 +14,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from annotate.grounding.instances import Detection
-from annotate.grounding.models import ModelLoadError
+from annotate.grounding.models import ModelLoadError, inference_context
 
 
 @dataclass
@@ -85,7 +85,7 @@ class GroundingDinoDetector:
             inputs = self.processor(images=chunk, text=[prompt] * len(chunk), return_tensors="pt")
             inputs = {k: v.to(self.device) for k, v in inputs.items()}
             inputs["pixel_values"] = inputs["pixel_values"].to(self.dtype or torch.float32)
-            with torch.inference_mode():
+            with inference_context(self.device, self.dtype):
                 outputs = self.model(**inputs)
             probs = torch.sigmoid(outputs.logits.float()).cpu()  # N Q T
             boxes = outputs.pred_boxes.float().cpu()  # N Q 4, (cx, cy, w, h) relative to the image

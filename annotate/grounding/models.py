@@ -172,6 +172,19 @@ def resolve_dtype(dtype: str | None, device: str):
     return table[dtype]
 
 
+def inference_context(device: str, dtype):
+    """`torch.inference_mode()` plus autocast when running in half precision: some ops of these models
+    (Grounding DINO's reference points, valid ratios) are computed in float32 whatever the weights, and
+    autocast keeps their products in the weights' dtype."""
+    import torch
+
+    stack = contextlib.ExitStack()
+    stack.enter_context(torch.inference_mode())
+    if dtype is not None and dtype != torch.float32:
+        stack.enter_context(torch.autocast(device_type=device.split(":")[0], dtype=dtype))
+    return stack
+
+
 @contextlib.contextmanager
 def _quiet_transformers() -> Iterator[None]:
     # Sam2Model loading a sam2_video folder warns that the model types differ; that is the documented way
@@ -217,8 +230,8 @@ def load_detector(
 
     from annotate.grounding.detect import GroundingDinoDetector
 
+    dev = resolve_device(device)  # before touching files: a bad device fails fast
     folder = resolve_model_folder(path_or_id, "detector", ("grounding-dino",), need_tokenizer=True)
-    dev = resolve_device(device)
     torch_dtype = resolve_dtype(dtype, dev)
     model = load_pretrained_strict(GroundingDinoForObjectDetection, folder, "detector", torch_dtype, dev)
     with _quiet_transformers():
@@ -247,8 +260,8 @@ def load_segmenter(
 
     from annotate.grounding.segment import Sam2Segmenter
 
+    dev = resolve_device(device)  # before touching files: a bad device fails fast
     folder = resolve_model_folder(path_or_id, "segmenter", ("sam2_video", "sam2"))
-    dev = resolve_device(device)
     torch_dtype = resolve_dtype(dtype, dev)
     image_model = load_pretrained_strict(Sam2Model, folder, "segmenter", torch_dtype, dev)
     video_model = load_pretrained_strict(Sam2VideoModel, folder, "segmenter", torch_dtype, dev)

@@ -17,6 +17,7 @@ import numpy as np
 
 from annotate.grounding.detect import CallStats
 from annotate.grounding.instances import Box
+from annotate.grounding.models import inference_context
 
 
 class FrameSource(Protocol):
@@ -69,7 +70,7 @@ class Sam2Segmenter:
             t0 = time.perf_counter()
             inputs = self.image_processor(images=chunk, input_boxes=chunk_boxes, return_tensors="pt")
             pixel_values = inputs["pixel_values"].to(self.device, self.dtype or torch.float32)
-            with torch.inference_mode():
+            with inference_context(self.device, self.dtype):
                 res = self.image_model(
                     pixel_values=pixel_values,
                     input_boxes=inputs["input_boxes"].to(self.device),
@@ -152,7 +153,6 @@ class Sam2Track:
         return proc["pixel_values_videos"][0].to(self.seg.dtype or torch.float32)
 
     def _ensure_features(self, t: int) -> None:
-        import torch
 
         cache = self.session.cache
         if t in cache._vision_features:
@@ -161,7 +161,7 @@ class Sam2Track:
         todo = [t] if i is None else self._order[i : i + self.seg.batch_size]
         t0 = time.perf_counter()
         pixels = self._pixels(todo).to(self.seg.device)
-        with torch.inference_mode():
+        with inference_context(self.seg.device, self.seg.dtype):
             feats = self.seg.video_model.get_image_features(pixels, return_dict=True)
         # Batched encoder pass, then one cache entry per frame in the layout `_prepare_vision_features`
         # reads: lists of (HW, 1, C) tensors.
@@ -183,7 +183,6 @@ class Sam2Track:
         return masks[0][0, 0].numpy().astype(bool)
 
     def seed(self, t: int, mask: np.ndarray) -> None:
-        import torch
 
         s = self.session
         idx = s.obj_id_to_idx(self.OBJ_ID)
@@ -197,17 +196,16 @@ class Sam2Track:
         self.seg.video_processor.add_inputs_to_inference_session(
             s, frame_idx=t, obj_ids=self.OBJ_ID, input_masks=np.asarray(mask, dtype=bool)
         )
-        with torch.inference_mode():
+        with inference_context(self.seg.device, self.seg.dtype):
             self.seg.video_model(inference_session=s, frame_idx=t)
         self.seg.video_stats.add(1, time.perf_counter() - t0)
 
     def step(self, t: int, reverse: bool = False) -> tuple[np.ndarray, float]:
         """Track local frame t -> (`H W` bool mask, object-score logit; < 0 means SAM2 sees no object)."""
-        import torch
 
         self._ensure_features(t)
         t0 = time.perf_counter()
-        with torch.inference_mode():
+        with inference_context(self.seg.device, self.seg.dtype):
             out = self.seg.video_model(inference_session=self.session, frame_idx=t, reverse=reverse)
         mask = self._mask(out.pred_masks)
         logit = float(out.object_score_logits.flatten()[0])
