@@ -27,8 +27,10 @@ class InspectConfig:
 
 def _fail(err) -> typer.Exit:
     from rich.console import Console
+    from rich.markup import escape
 
-    Console(stderr=True).print(f"[bold red]error:[/] {err}", highlight=False, soft_wrap=True)
+    # escape: the message's "[file ..., topic ...]" prefix is not rich markup
+    Console(stderr=True).print(f"[bold red]error:[/] {escape(str(err))}", highlight=False, soft_wrap=True)
     return typer.Exit(getattr(err, "exit_code", 1))
 
 
@@ -58,6 +60,7 @@ def inspect_cmd(
 
 def run_inspect(config: InspectConfig) -> None:
     from rich.console import Console
+    from rich.markup import escape
     from rich.table import Table
 
     from annotate.sources import detect_format
@@ -82,7 +85,9 @@ def run_inspect(config: InspectConfig) -> None:
     ) as bar:
         task = bar.add_task("reading", total=None)
         report = inspect_path(config.file, progress=lambda: bar.advance(task))
-    table = Table(title=f"{config.file}  ({report.duration_s:.2f} s, {report.message_count} messages)")
+    table = Table(
+        title=escape(f"{config.file}  ({report.duration_s:.2f} s, {report.message_count} messages)")
+    )
     for col in ("topic", "type", "count", "rate Hz", "first s", "last s", "notes"):
         table.add_column(col, overflow="fold")
     for t in report.topics:
@@ -93,11 +98,11 @@ def run_inspect(config: InspectConfig) -> None:
             f"{t.rate_hz:.2f}" if t.rate_hz else "-",
             f"{t.first_s:.3f}" if t.first_s is not None else "-",
             f"{t.last_s:.3f}" if t.last_s is not None else "-",
-            f"[red]cannot decode: {t.problem}[/]" if t.problem else t.detail,
+            f"[red]cannot decode: {escape(t.problem)}[/]" if t.problem else escape(t.detail),
         )
     console.print(table)
     for note in report.notes:
-        console.print(f"[yellow]note:[/] {note}", highlight=False)
+        console.print(f"[yellow]note:[/] {escape(note)}", highlight=False)
     if report.proposal is None:
         console.print("[yellow]no camera topic found: no mapping proposed[/]")
         if config.mapping_out:
@@ -216,6 +221,7 @@ def convert_cmd(
 
 def run_convert(config) -> None:
     from rich.console import Console
+    from rich.markup import escape
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from annotate.sources.convert import run
@@ -243,4 +249,6 @@ def run_convert(config) -> None:
         highlight=False,
     )
     for s in report.skipped:
-        console.print(f"[yellow]skipped episode {s['episode_index']}:[/] {s['reason']}", highlight=False)
+        console.print(
+            f"[yellow]skipped episode {s['episode_index']}:[/] {escape(s['reason'])}", highlight=False
+        )

@@ -78,12 +78,35 @@ def features_for(ep: Episode) -> tuple[dict, dict[str, tuple[int, int, int]]]:
     return feats, shapes
 
 
+@contextlib.contextmanager
+def quiet_encoders():
+    """Silence FFmpeg's per-encoder statistics and datasets' per-episode progress bars while converting
+    (the command draws its own progress bar); both are restored afterwards."""
+    import av.logging
+    from datasets.utils import logging as ds_logging
+
+    level, bars = av.logging.get_level(), ds_logging.is_progress_bar_enabled()
+    av.logging.set_level(av.logging.ERROR)
+    ds_logging.disable_progress_bar()
+    try:
+        yield
+    finally:
+        av.logging.set_level(level)
+        if bars:
+            ds_logging.enable_progress_bar()
+
+
 def run(
     config: ConvertConfig,
     on_frame: Callable[[int], None] | None = None,
     on_episode: Callable[[Episode], None] | None = None,
 ) -> ConvertReport:
     """Convert `config.src` into a LeRobot v3 dataset at `config.out`."""
+    with quiet_encoders():
+        return _run(config, on_frame, on_episode)
+
+
+def _run(config: ConvertConfig, on_frame, on_episode) -> ConvertReport:
     os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1 prints its banner per episode otherwise
     from lerobot.configs.video import RGBEncoderConfig
     from lerobot.datasets.lerobot_dataset import LeRobotDataset

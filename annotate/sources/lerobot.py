@@ -270,17 +270,20 @@ def _read_lerobot_frames(
 ) -> Iterator[np.ndarray]:
     meta = src.dataset.meta
     if camera in meta.video_keys:
-        from lerobot.datasets.video_utils import decode_video_frames
-
         from_ts = float(meta.episodes[ep_idx][f"videos/{camera}/from_timestamp"])
         path = src.dataset.root / meta.get_video_file_path(ep_idx, camera)
         idx = list(indices)
+        query = [from_ts + float(ts[i]) for i in idx]
+        if src.video_backend == "pyav":
+            yield from _stream_pyav(path, query, idx, src.tolerance_s, camera, ep_idx)
+            return
+        from lerobot.datasets.video_utils import decode_video_frames
+
         for c in range(0, len(idx), DECODE_CHUNK):
             chunk = idx[c : c + DECODE_CHUNK]
-            query = [from_ts + float(ts[i]) for i in chunk]
             try:
                 frames = decode_video_frames(
-                    path, query, src.tolerance_s, src.video_backend, return_uint8=True
+                    path, query[c : c + DECODE_CHUNK], src.tolerance_s, src.video_backend, return_uint8=True
                 )
             except Exception as err:
                 raise IngestError(
@@ -301,3 +304,52 @@ def _read_lerobot_frames(
     for i in indices:
         img = hf[start + int(i)][camera]
         yield np.asarray(img.convert("RGB"), dtype=np.uint8)
+
+
+def _stream_pyav(
+    path: Path, query: list[float], idx: list[int], tolerance_s: float, camera: str, ep_idx: int
+) -> Iterator[np.ndarray]:
+    """The frames nearest to the ascending `query` timestamps (s), within `tolerance_s` as lerobot's own
+    decoder checks, in one forward pass from the keyframe before the first: lerobot's pyav decoder holds
+    every frame between its first and last query and re-seeks per call, this holds two."""
+    import av
+
+    def fail(i: int, why: str) -> IngestError:
+        return IngestError(why, file=path, topic=camera, episode=ep_idx, index=idx[i])
+
+    if not query:
+        return
+    with av.open(str(path)) as container:
+        stream = container.streams.video[0]
+        container.seek(
+            max(0, round(query[0] / stream.time_base) - 1), backward=True, any_frame=False, stream=stream
+        )
+        prev = None  # (timestamp, frame) of the last decoded frame before the current query
+        q = 0
+        try:
+            for frame in container.decode(stream):
+                if frame.pts is None:
+                    continue
+                t = float(frame.pts * stream.time_base)
+                while q < len(query) and t >= query[q]:
+                    best = (
+                        (t, frame) if prev is None or abs(t - query[q]) <= abs(query[q] - prev[0]) else prev
+                    )
+                    if abs(best[0] - query[q]) >= tolerance_s:
+                        raise fail(
+                            q,
+                            f"no video frame within {tolerance_s} s of {query[q]:.4f} s (nearest at "
+                            f"{best[0]:.4f} s)",
+                        )
+                    yield best[1].to_ndarray(format="rgb24")
+                    q += 1
+                if q == len(query):
+                    return
+                prev = (t, frame)
+        except av.FFmpegError as err:
+            raise fail(min(q, len(idx) - 1), f"cannot decode the video ({err})") from None
+        while q < len(query):  # queries after the last frame: the last frame, if it is close enough
+            if prev is None or abs(prev[0] - query[q]) >= tolerance_s:
+                raise fail(q, f"the video ends before {query[q]:.4f} s")
+            yield prev[1].to_ndarray(format="rgb24")
+            q += 1
