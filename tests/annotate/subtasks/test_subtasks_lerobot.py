@@ -120,3 +120,19 @@ def test_bad_inputs_are_clear_and_write_nothing(dataset, tmp_path):
     with pytest.raises(LanguageWriteError, match="not a LeRobot v3 dataset"):
         write_lerobot_language(tmp_path, records)
     assert {p: p.read_bytes() for p in (dataset / "data").rglob("*.parquet")} == before
+
+
+def test_ingest_source_sees_the_written_subtasks_as_spans(dataset):
+    """The annotate pipeline reads episodes through `annotate.sources`: after --write-lerobot-language its
+    episodes carry the subtasks as dataset spans, and the step reuses them."""
+    from annotate.sources import open_source
+
+    step = SubtaskStep()
+    records = {r.episode_index: r for r in (step.run(i) for i in read_lerobot_episodes(dataset))}
+    write_lerobot_language(dataset, records.values())
+    for ep in open_source(dataset).episodes():
+        want = [(s.start_frame, s.end_frame, s.text) for s in records[ep.episode_index].subtasks]
+        assert [(s.start, s.end, s.text) for s in ep.spans] == want
+        again = step.run(ep)
+        assert again.subtasks == records[ep.episode_index].subtasks
+        assert again.assignment == ("dataset_spans" if len(want) > 1 else "single")
