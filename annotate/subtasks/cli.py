@@ -245,7 +245,7 @@ def subtasks(
     max_subtasks: int = typer.Option(
         8, "--max-subtasks", help="More subtasks than this is an invalid LLM answer."
     ),
-    cache_dir: Path = typer.Option(
+    cache_dir: Path | None = typer.Option(
         None,
         "--cache-dir",
         help="Disk cache of LLM answers keyed by (instruction, "
