@@ -67,12 +67,16 @@ def token_rule(cfg: AnnotateConfig) -> TokenMaskRule:
 
 def build_steps(cfg: AnnotateConfig, paths: ModelPaths, grid: StudentGrid = StudentGrid()) -> list[Step]:
     """subtasks -> grounding -> teacher, models loaded on `cfg.device`."""
+    # Our progress display is the one to watch; transformers' per-model "Loading weights" bars are noise.
+    from transformers.utils import logging as hf_logging
+
     from annotate.grounding.models import load_detector, load_segmenter, resolve_device
     from annotate.grounding.step import GroundingConfig, GroundingStep
     from annotate.subtasks.cli import SubtasksConfig, UsageError, build_decomposer
     from annotate.subtasks.temporal import AssignmentConfig
     from annotate.teacher import TargetConfig, load_teacher
 
+    hf_logging.disable_progress_bar()
     scfg = SubtasksConfig(
         backend=cfg.llm,
         url=cfg.llm_url,

@@ -60,7 +60,9 @@ class Shard:
             raise PlanError(f"--shard {text!r}: expected RANK/WORLD with 0 <= RANK < WORLD, e.g. 0/4")
         rank, world = int(m.group(1)), int(m.group(2))
         if world < 1 or not 0 <= rank < world:
-            raise PlanError(f"--shard {text!r}: RANK must be in 0..WORLD-1 and WORLD >= 1")
+            raise PlanError(
+                f"--shard {text!r}: expected RANK/WORLD with 0 <= RANK < WORLD (RANK counts from 0)"
+            )
         return cls(rank, world)
 
     def select(self, episodes: list[int]) -> list[int]:

@@ -1,0 +1,104 @@
+"""SIGKILL at 10 random moments: every resume completes, the store verifies, and it is byte-identical to an
+uninterrupted run (manifest creation time aside; token-pack headers compared canonically, see
+`pipeline_helpers.canonical_safetensors`).
+
+Each run is a real separate process killed with SIGKILL. The processes are forked from a forkserver
+that has already imported torch, transformers and lerobot, so a run costs its own work and model
+loading, not the 5 s of imports a fresh interpreter would add to each of the 21 runs.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import random
+import signal
+import sys
+import time
+from pathlib import Path
+
+from pipeline_helpers import diff_stores, verify_code
+
+PRELOAD = [
+    "torch",
+    "transformers",
+    "lerobot.datasets.lerobot_dataset",
+    "annotate.pipeline.run",
+    "annotate.pipeline.build",
+    "annotate.grounding.step",
+    "annotate.teacher.teacher",
+    "pipeline_helpers",
+]
+
+
+def annotate_child(dataset: str, out: str) -> None:
+    """The child: `run()` exactly as `sam3d annotate DATASET --out OUT --preset tiny` calls it."""
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, 1)
+    os.dup2(devnull, 2)
+    from annotate.pipeline.config import AnnotateConfig
+    from annotate.pipeline.run import run
+
+    summary = run(
+        AnnotateConfig(dataset=dataset, out=Path(out), preset="tiny", progress=False), echo=lambda *a: None
+    )
+    sys.exit(0 if summary["verify"] == 0 else 1)
+
+
+def _phase(out: Path) -> str:
+    if not (out / "manifest.json").exists():
+        return "before-manifest"
+    journal = (out / "journal.jsonl").read_text() if (out / "journal.jsonl").exists() else ""
+    done = journal.count('"event":"done"')
+    return "complete" if (out / "annotate_summary.json").exists() else f"mid-run ({done} done)"
+
+
+def test_sigkill_at_random_moments_then_resume(tmp_path, small_dataset, reference_store):
+    os.environ["PYTHONPATH"] = os.pathsep.join([str(Path(__file__).parent), os.environ.get("PYTHONPATH", "")])
+    ctx = multiprocessing.get_context("forkserver")
+    ctx.set_forkserver_preload(PRELOAD)
+
+    def start(out: Path):
+        p = ctx.Process(target=annotate_child, args=(str(small_dataset), str(out)))
+        p.start()
+        return p
+
+    # Start the server (its preload is paid once, here), then the uninterrupted run in a child like the
+    # others: its duration spans the kill moments.
+    warm = ctx.Process(target=os.getpid)
+    warm.start()
+    warm.join()
+    t0 = time.perf_counter()
+    p = start(tmp_path / "uninterrupted")
+    startup = None
+    while p.is_alive():
+        if startup is None and (tmp_path / "uninterrupted" / "manifest.json").exists():
+            startup = time.perf_counter() - t0  # models loaded, dataset opened, store created
+        time.sleep(0.01)
+    p.join()
+    duration = time.perf_counter() - t0
+    assert p.exitcode == 0
+    assert diff_stores(tmp_path / "uninterrupted", reference_store) == []
+
+    rng = random.Random(20240609)
+    phases = []
+    for i in range(10):
+        out = tmp_path / f"kill{i}"
+        # Anywhere from half-way through start-up to the end: the kills land mostly in the work itself.
+        moment = rng.uniform(0.5 * (startup or 0.0), duration)
+        p = start(out)
+        time.sleep(moment)
+        try:
+            os.kill(p.pid, signal.SIGKILL)
+        except ProcessLookupError:  # it finished first (forkserver children are reaped by the server)
+            pass
+        p.join()
+        phases.append(_phase(out))
+        # Resume: the same command, run to the end.
+        p = start(out)
+        p.join()
+        assert p.exitcode == 0, f"resume after a kill at {moment:.2f} s ({phases[-1]}) failed"
+        assert verify_code(out) == 0
+        assert diff_stores(out, reference_store) == [], f"kill at {moment:.2f} s ({phases[-1]})"
+    # The kills must have hit the work itself, not only start-up: most land after the manifest.
+    assert sum(ph.startswith("mid-run") for ph in phases) >= 3, phases
