@@ -9,6 +9,7 @@ loading, not the 5 s of imports a fresh interpreter would add to each of the 21 
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing
 import os
 import random
@@ -88,10 +89,9 @@ def test_sigkill_at_random_moments_then_resume(tmp_path, small_dataset, referenc
         moment = rng.uniform(0.5 * (startup or 0.0), duration)
         p = start(out)
         time.sleep(moment)
-        try:
+        # ProcessLookupError: it finished first (forkserver children are reaped by the server).
+        with contextlib.suppress(ProcessLookupError):
             os.kill(p.pid, signal.SIGKILL)
-        except ProcessLookupError:  # it finished first (forkserver children are reaped by the server)
-            pass
         p.join()
         phases.append(_phase(out))
         # Resume: the same command, run to the end.
