@@ -306,13 +306,16 @@ def convert_checkpoint(
             }
         else:
             arch = infer_timm_arch(sd, num_heads=num_heads, where=where)
+            model = TeacherModel(arch)
+            _check_keys(sd, {k: tuple(v.shape) for k, v in model.backbone.state_dict().items()}, "", where)
             state = {"backbone." + k: v for k, v in sd.items()}
         default_name = "dinov2"
     else:
         raise TeacherError(f"unknown checkpoint source {source!r} (sam3d or dinov2)")
     if preset is not None and arch != PRESETS[preset]:
-        raise TeacherError(f"{where}: the checkpoint's architecture {arch} is not the {preset!r} preset's "
-                           f"{PRESETS[preset]}")
+        raise TeacherError(
+            f"{where}: the checkpoint's architecture {arch} is not the {preset!r} preset's {PRESETS[preset]}"
+        )
     info = TeacherInfo(
         name=name or f"{default_name}-{_arch_tag(arch)}",
         arch=arch,
@@ -324,9 +327,10 @@ def convert_checkpoint(
             "prefix": SAM3D_BACKBONE if source == "sam3d" else "",
         },
     )
-    save_teacher(state, info, out)
-    load_teacher_model(out)  # a folder that does not load back strictly is never left behind as good
-    return out
+    # Load into the model strictly before anything is written: a folder that would not load is never made.
+    _check_keys(state, {k: tuple(v.shape) for k, v in model.state_dict().items()}, "", where)
+    model.load_state_dict(state, strict=True)
+    return save_teacher(state, info, out)
 
 
 def _arch_tag(arch: ViTArch) -> str:
