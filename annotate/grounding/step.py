@@ -367,46 +367,40 @@ class GroundingStep:
         )
 
     def run(self, episode: GroundingEpisode) -> EpisodeGrounding:
-        cfg, subtasks = self.config, episode.subtasks
-        per_cam: dict[str, list[_Frame]] = {}
+        per_cam: dict[str, list[FrameResult]] = {}
         calls = Calls()
         det, seg = self.detector, self.segmenter
         for cam in episode.cameras:
             before = (det.stats.frames, det.stats.batches, seg.image_stats.frames, seg.video_stats.frames)
             secs = (det.stats.seconds, seg.image_stats.seconds + seg.video_stats.seconds)
-            placed_by_phrase: dict[str, list[Box | None]] = {}
-            out: list[_Frame] = []
-            for sub in subtasks.subtasks:
-                placed = placed_by_phrase.setdefault(normalize_phrase(sub.target), [])
-                span = _SpanTracker(
-                    self, episode.frames[cam], sub.start_frame, sub.end_frame + 1, sub.target, list(placed)
-                ).run()
-                out.extend(span)
-                # Where this subtask left its object: what a later subtask with the same phrase skips.
-                placed.append(next((f.box for f in reversed(span) if f.mask is not None), None))
-            per_cam[cam] = out
+            per_cam[cam] = self._camera(episode, cam)
             after = (det.stats.frames, det.stats.batches, seg.image_stats.frames, seg.video_stats.frames)
-            counts = dict(
-                zip(
-                    ("detector", "detector_batches", "segmenter_image", "segmenter_video"),
-                    (a - b for a, b in zip(after, before, strict=True)),
-                    strict=True,
-                )
-            )
+            keys = ("detector", "detector_batches", "segmenter_image", "segmenter_video")
+            counts = {k: a - b for k, a, b in zip(keys, after, before, strict=True)}
             calls.per_camera[cam] = counts
             for key, value in counts.items():
                 setattr(calls, key, getattr(calls, key) + value)
             calls.seconds["detector"] += det.stats.seconds - secs[0]
             calls.seconds["segmenter"] += seg.image_stats.seconds + seg.video_stats.seconds - secs[1]
+        results = [per_cam[cam][t] for t in range(episode.subtasks.length) for cam in episode.cameras]
+        return EpisodeGrounding(episode_index=episode.episode_index, results=results, calls=calls)
 
-        results: list[FrameResult] = []
-        shapes = {cam: np.asarray(episode.frames[cam][0:1]).shape[1:3] for cam in episode.cameras}
-        for t in range(subtasks.length):
-            sub_idx = subtasks.subtask_of_frame(t)
-            for cam in episode.cameras:
-                f, (h, w) = per_cam[cam][t], shapes[cam]
+    def _camera(self, episode: GroundingEpisode, cam: str) -> list[FrameResult]:
+        cfg, frames = self.config, episode.frames[cam]
+        h, w = np.asarray(frames[0:1]).shape[1:3]
+        placed_by_phrase: dict[str, list[Box | None]] = {}
+        out: list[FrameResult] = []
+        for sub_idx, sub in enumerate(episode.subtasks.subtasks):
+            placed = placed_by_phrase.setdefault(normalize_phrase(sub.target), [])
+            span = _SpanTracker(
+                self, frames, sub.start_frame, sub.end_frame + 1, sub.target, list(placed)
+            ).run()
+            # Where this subtask left its object: what a later subtask with the same phrase skips.
+            placed.append(next((f.box for f in reversed(span) if f.mask is not None), None))
+            for t, f in enumerate(span, start=sub.start_frame):
                 has = f.mask is not None
-                results.append(
+                # Encoded at once: an episode's full-resolution masks are never all held.
+                out.append(
                     FrameResult(
                         episode_index=episode.episode_index,
                         frame_index=t,
@@ -424,4 +418,4 @@ class GroundingStep:
                         reason=f.reason,
                     )
                 )
-        return EpisodeGrounding(episode_index=episode.episode_index, results=results, calls=calls)
+        return out

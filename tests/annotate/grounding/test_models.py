@@ -156,6 +156,15 @@ def test_bfloat16_loading_runs(tiny_models):
     img = np.full((96, 128, 3), 128, np.uint8)
     hits = det.detect([img], "red cube", box_threshold=0.0, text_threshold=0.0)
     assert len(hits) == 1 and hits[0] and all(isinstance(d, Detection) for d in hits[0])
+    seg = load_segmenter(tiny_models.segmenter, device="cpu", dtype="bfloat16")
+    assert next(seg.video_model.parameters()).dtype == torch.bfloat16
+    frames = np.stack([img] * 4)
+    seed = seg.box_masks([img], [(20.0, 20.0, 80.0, 70.0)])[0]
+    assert seed.mask.shape == (96, 128) and seed.mask.dtype == bool
+    track = seg.open_track(frames, 0, 4)
+    track.seed(0, seed.mask)
+    mask, logit = track.step(1)
+    assert mask.shape == (96, 128) and np.isfinite(logit)
 
 
 def test_detector_matches_transformers_post_processing(detector):
