@@ -161,15 +161,19 @@ def resolve_device(device: str | None = "auto") -> str:
 
 
 def resolve_dtype(dtype: str | None, device: str):
-    """'auto' -> bfloat16 on a GPU, float32 on CPU; else 'float32' | 'bfloat16' | 'float16'."""
+    """'auto' -> bfloat16 on a GPU, float32 on CPU; else 'float32' | 'bfloat16' | 'float16' (or fp32/bf16/fp16)."""
     import torch
 
     if dtype in (None, "auto"):
         return torch.bfloat16 if device.startswith("cuda") else torch.float32
     table = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
-    if dtype not in table:
-        raise ModelLoadError(f"dtype {dtype!r}: expected one of auto, {', '.join(table)}")
-    return table[dtype]
+    aliases = {"fp32": "float32", "bf16": "bfloat16", "fp16": "float16"}
+    name = aliases.get(str(dtype), str(dtype))
+    if name not in table:
+        raise ModelLoadError(
+            f"dtype {dtype!r}: expected one of auto, {', '.join(table)} (or bf16, fp32, fp16)"
+        )
+    return table[name]
 
 
 def inference_context(device: str, dtype):

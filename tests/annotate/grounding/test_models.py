@@ -142,7 +142,7 @@ def test_yolo_world_is_optional_and_says_so(tmp_path):
 def test_device_and_dtype_options():
     assert resolve_dtype("auto", "cpu") == torch.float32
     assert resolve_dtype("auto", "cuda") == torch.bfloat16
-    assert resolve_dtype("bfloat16", "cpu") == torch.bfloat16
+    assert resolve_dtype("bfloat16", "cpu") == resolve_dtype("bf16", "cpu") == torch.bfloat16
     with pytest.raises(ModelLoadError, match="dtype 'fp8'"):
         resolve_dtype("fp8", "cpu")
     if not torch.cuda.is_available():
