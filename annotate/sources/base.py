@@ -92,6 +92,8 @@ class SkippedEpisode:
 
 # (camera key, frame indices sorted ascending, repeats allowed) -> one H W 3 uint8 RGB array per index
 FrameReader = Callable[[str, Sequence[int]], Iterator[np.ndarray]]
+# (frame indices sorted ascending) -> {camera key: H W 3 uint8 RGB} per index, all cameras in one pass
+FrameSetReader = Callable[[Sequence[int]], Iterator[dict[str, np.ndarray]]]
 
 
 @dataclass(frozen=True, eq=False)
@@ -111,10 +113,34 @@ class Episode:
     action_names: tuple[str, ...] | None = None
     origin: str = ""  # where it came from (file or dataset root), for messages
     info: Mapping[str, Any] = field(default_factory=dict)  # provenance: sync counts, source episode, topics
+    read_frame_sets: FrameSetReader | None = field(default=None, repr=False)  # optional one-pass reader
 
     @property
     def length(self) -> int:
         return int(self.state.shape[0])
+
+    def frame_sets(self, indices: Sequence[int] | None = None) -> Iterator[dict[str, np.ndarray]]:
+        """Yield `{camera: H W 3 uint8 RGB}` for each (ascending) index: every camera's frame together, in
+        one pass over the data where the source supports it (bags, MCAP), else camera streams in step."""
+        idx = self._check(list(range(self.length)) if indices is None else [int(i) for i in indices])
+        if any(a > b for a, b in zip(idx, idx[1:], strict=False)):
+            raise ValueError("frame_sets needs ascending indices")
+        if self.read_frame_sets is not None:
+            return self.read_frame_sets(idx)
+        return self._in_step(idx)
+
+    def _in_step(self, idx: list[int]) -> Iterator[dict[str, np.ndarray]]:
+        streams = {cam: self.read_frames(cam, idx) for cam in self.camera_keys}
+        for _ in idx:
+            yield {cam: next(it) for cam, it in streams.items()}
+
+    def _check(self, idx: list[int]) -> list[int]:
+        if any(i < 0 or i >= self.length for i in idx):
+            bad = next(i for i in idx if i < 0 or i >= self.length)
+            raise IndexError(
+                f"frame {bad} out of range for episode {self.episode_index} of length {self.length}"
+            )
+        return idx
 
     def frames(self, camera: str, indices: Sequence[int] | None = None) -> Iterator[np.ndarray]:
         """Yield `H W 3` uint8 RGB frames of `camera`, one per index (all frames when `indices` is None).
@@ -124,12 +150,7 @@ class Episode:
             raise KeyError(
                 f"episode {self.episode_index} has no camera {camera!r}; cameras: {self.camera_keys}"
             )
-        idx = list(range(self.length)) if indices is None else [int(i) for i in indices]
-        if any(i < 0 or i >= self.length for i in idx):
-            bad = next(i for i in idx if i < 0 or i >= self.length)
-            raise IndexError(
-                f"frame {bad} out of range for episode {self.episode_index} of length {self.length}"
-            )
+        idx = self._check(list(range(self.length)) if indices is None else [int(i) for i in indices])
         if all(a <= b for a, b in zip(idx, idx[1:], strict=False)):
             return self.read_frames(camera, idx)
         return self._unordered(camera, idx)

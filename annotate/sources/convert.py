@@ -152,7 +152,9 @@ def _run(config: ConvertConfig, on_frame, on_episode) -> ConvertReport:
                     robot_type=getattr(getattr(source, "mapping", None), "robot_type", None) or "unknown",
                     use_videos=True,
                     rgb_encoder=encoder,
-                    streaming_encoding=True,
+                    # Not lerobot's streaming encoder: built for live recording, it drops frames when the
+                    # encoder falls behind. Frames go to temporary PNGs and are encoded per episode.
+                    streaming_encoding=False,
                     video_backend=config.video_backend,
                 )
             try:
@@ -222,9 +224,8 @@ def _check_compatible(ep: Episode, fps: float, shapes: dict, feats: dict) -> Non
 
 
 def _write_episode(ds, ep: Episode, on_frame) -> None:
-    streams = {cam: ep.frames(cam) for cam in ep.camera_keys}
-    for t in range(ep.length):
-        frame = {cam: next(it) for cam, it in streams.items()}
+    for t, images in enumerate(ep.frame_sets()):
+        frame = dict(images)
         frame[STATE_KEY] = ep.state[t]
         frame[ACTION_KEY] = ep.action[t]
         frame["task"] = ep.instruction
@@ -234,7 +235,8 @@ def _write_episode(ds, ep: Episode, on_frame) -> None:
             raise IngestError(f"frame {t} rejected by the LeRobot writer: {err}", index=t) from None
         if on_frame is not None:
             on_frame(1)
-    ds.save_episode()
+    # In-process encoding: FFmpeg's log level set here applies, and no process pool per episode.
+    ds.save_episode(parallel_encoding=False)
 
 
 def _write_report(path: Path, config: ConvertConfig, source, report: ConvertReport) -> None:

@@ -8,6 +8,7 @@ images are decoded later, when `Episode.frames()` is iterated, by a fresh read o
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from functools import partial
@@ -334,6 +335,15 @@ class RosSource:
         state_names = tuple(m.state.names) if m.state.names else self._names(log, m.state, vectors["state"])
         action_names = tuple(m.action.names) if m.action.names else None
         frame_index = {key: res.indices[topic] for key, topic in cams.items()}
+        set_reader = partial(
+            _read_frame_sets,
+            tuple(rec),
+            cams,
+            window,
+            frame_index,
+            {k: shapes[t] for k, t in cams.items()},
+            index,
+        )
         reader = partial(
             _read_frames,
             tuple(rec),
@@ -364,6 +374,7 @@ class RosSource:
             action=vectors["action"][res.indices[m.action.topic]].astype(np.float32),
             timestamps=(res.ticks_ns - first_tick) / 1e9,
             read_frames=reader,
+            read_frame_sets=set_reader,
             state_names=state_names,
             action_names=action_names,
             origin=log.name,
@@ -429,4 +440,61 @@ def _read_frames(
         file=rec[0],
         topic=topic,
         episode=episode,
+    )
+
+
+def _read_frame_sets(
+    rec: tuple[Path, ...],
+    cams: dict[str, str],
+    window: tuple[int, int | None],
+    frame_index: dict[str, np.ndarray],
+    shapes: dict[str, tuple[int, ...]],
+    episode: int,
+    indices: Sequence[int],
+) -> Iterator[dict[str, np.ndarray]]:
+    """Every camera's frames `indices` in one time-ordered pass over the window (one open, one read of each
+    chunk); a camera ahead of the others is held only until the others catch up."""
+    n = len(indices)
+    if not n:
+        return
+    by_topic = {t: k for k, t in cams.items()}
+    wanted = {k: frame_index[k][list(indices)] for k in cams}
+    filled = dict.fromkeys(cams, 0)  # positions of `indices` decoded so far, per camera
+    seen = dict.fromkeys(cams, 0)  # messages of each camera passed so far (the ordinal of the next one)
+    ready: dict[str, deque] = {k: deque() for k in cams}
+    emitted = 0
+    with open_log(rec) as log:
+        for topic, _, raw in log.raw(list(cams.values()), *window):
+            key = by_topic[topic]
+            ordinal = seen[key]
+            seen[key] += 1
+            pos = filled[key]
+            if pos == n or wanted[key][pos] != ordinal:
+                continue
+            try:
+                img = decode_image_message(log.decode(topic, raw), topic=topic)
+            except IngestError as err:
+                raise err.located(file=log.name, episode=episode, index=ordinal) from None
+            if img.shape != shapes[key]:
+                raise IngestError(
+                    f"frame size changes within the episode: {img.shape} after {shapes[key]}",
+                    file=log.name,
+                    topic=topic,
+                    episode=episode,
+                    index=ordinal,
+                )
+            first = True
+            while pos < n and wanted[key][pos] == ordinal:
+                ready[key].append(img if first else img.copy())
+                first = False
+                pos += 1
+            filled[key] = pos
+            while all(ready[k] for k in cams):
+                yield {k: ready[k].popleft() for k in cams}
+                emitted += 1
+                if emitted == n:
+                    return
+    short = [cams[k] for k in cams if filled[k] < n]
+    raise IngestError(
+        f"cameras have fewer messages than when the episode was read: {short}", file=rec[0], episode=episode
     )

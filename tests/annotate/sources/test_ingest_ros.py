@@ -181,3 +181,16 @@ def test_episode_arrays_are_small_and_frames_stream(ros2_mcap_bag):
     assert first.shape == (96, 128, 3)
     assert ep.state.nbytes + ep.action.nbytes + ep.timestamps.nbytes < 2000  # images are not held
     assert BASE_TIME_NS <= ep.info["first_tick_ns"] < BASE_TIME_NS + 10**9
+
+
+def test_frame_sets_read_every_camera_in_one_pass(ros1_bag, bag_episodes):
+    ep = list(RosSource(ros1_bag.path, ros_mapping("gap")).episodes())[1]
+    sets = list(ep.frame_sets())
+    assert len(sets) == ep.length and set(sets[0]) == set(ep.camera_keys)
+    for key in ep.camera_keys:
+        for got, alone in zip((s[key] for s in sets), ep.frames(key), strict=True):
+            np.testing.assert_array_equal(got, alone)
+    picked = list(ep.frame_sets([3, 3, 11]))
+    np.testing.assert_array_equal(picked[2][WRIST], bag_episodes[1].frames[WRIST][11])
+    with pytest.raises(ValueError, match="ascending"):
+        ep.frame_sets([4, 2])
