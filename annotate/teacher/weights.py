@@ -126,16 +126,25 @@ def read_checkpoint(path: str | Path, *, trust_pickle: bool = False) -> dict[str
             "Only if it comes from a source you trust (e.g. facebook/sam-3d-objects), pass --trust-pickle "
             "(trust_pickle=True); the result is written as safetensors so this happens once."
         )
+    # mmap: the generator's weights beside the encoder (several GB in ss_generator.ckpt) are never read in.
+    mmap = _is_zip(path)
     try:
         # The restricted unpickler first: plain tensors load without running anything.
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+        ckpt = torch.load(path, map_location="cpu", weights_only=True, mmap=mmap)
     except pickle.UnpicklingError:
         # Lightning pickles hyper-parameters and callback state (arbitrary objects); the caller vouched.
-        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+        ckpt = torch.load(path, map_location="cpu", weights_only=False, mmap=mmap)
     state = ckpt.get("state_dict", ckpt) if isinstance(ckpt, Mapping) else None
     if not isinstance(state, Mapping):
         raise TeacherError(f"{path}: expected a state dict (or a Lightning checkpoint with 'state_dict')")
     return {k: v for k, v in state.items() if isinstance(v, torch.Tensor)}
+
+
+def _is_zip(path: Path) -> bool:
+    """torch.save's (default, zip) format, which torch.load can memory-map; legacy pickles cannot be."""
+    import zipfile
+
+    return zipfile.is_zipfile(path)
 
 
 def _need(sd: Mapping[str, torch.Tensor], key: str, prefix: str, where: str) -> torch.Tensor:
