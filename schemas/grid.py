@@ -54,17 +54,28 @@ def cell_coverage(mask: np.ndarray, grid: StudentGrid) -> np.ndarray:
     return covered / float(grid.patch_size**2)
 
 
-def token_mask(mask: np.ndarray, grid: StudentGrid, rule: TokenMaskRule) -> np.ndarray:
-    """`H W` bool -> `grid_h*grid_w` bool in raster order: cells covered >= tau, dilated by `rule.dilation`
-    cells (a square structuring element), never extending into letterbox padding."""
+# Overlap sums carry float noise (a 640x360 frame's half-image row sums to 0.49999999999999 in some cells
+# and 0.50000000000002 in others): a rule must not split one row of identically covered cells.
+SLACK = 1e-9
+
+
+def token_cells(mask: np.ndarray, grid: StudentGrid, rule: TokenMaskRule) -> np.ndarray:
+    """`H W` bool -> `grid_h grid_w` bool: cells covered >= tau (and more than nothing, so tau = 0 means any
+    overlap), grown by `rule.dilation` cells (a 3x3 square, that many times), never onto cells that show
+    only letterbox padding."""
     cov = cell_coverage(mask, grid)
-    tokens = cov >= rule.tau if rule.tau > 0 else cov > 0
+    cells = (cov >= rule.tau - SLACK) & (cov > SLACK)
     if rule.dilation:
         from scipy.ndimage import binary_dilation
 
-        tokens = binary_dilation(tokens, iterations=rule.dilation, structure=np.ones((3, 3), bool))
-        tokens &= valid_cells(mask.shape, grid)
-    return tokens.ravel()
+        cells = binary_dilation(cells, iterations=rule.dilation, structure=np.ones((3, 3), bool))
+        cells &= valid_cells(mask.shape, grid)
+    return cells
+
+
+def token_mask(mask: np.ndarray, grid: StudentGrid, rule: TokenMaskRule) -> np.ndarray:
+    """`H W` bool -> `grid_h*grid_w` bool token mask in raster order (`token_cells`, flattened)."""
+    return token_cells(mask, grid, rule).ravel()
 
 
 def valid_cells(shape: tuple[int, int], grid: StudentGrid) -> np.ndarray:

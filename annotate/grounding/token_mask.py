@@ -22,10 +22,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from schemas.grid import Letterbox, cell_coverage, valid_cells
+from schemas import grid as grid_lib
+from schemas.grid import Letterbox
 from schemas.manifest import StudentGrid, TokenMaskRule
-
-SLACK = 1e-9
 
 
 def letterbox(height: int, width: int, grid: StudentGrid = StudentGrid()) -> Letterbox:
@@ -33,16 +32,6 @@ def letterbox(height: int, width: int, grid: StudentGrid = StudentGrid()) -> Let
     if height <= 0 or width <= 0:
         raise ValueError(f"camera frame must be non-empty, got {height}x{width}")
     return Letterbox.of(height, width, grid.input_size, grid.input_size)
-
-
-def _dilate(cells: np.ndarray, radius: int) -> np.ndarray:
-    h, w = cells.shape
-    padded = np.pad(cells, radius)
-    out = np.zeros_like(cells)
-    for dy in range(2 * radius + 1):
-        for dx in range(2 * radius + 1):
-            out |= padded[dy : dy + h, dx : dx + w]
-    return out
 
 
 def token_cells(
@@ -53,11 +42,7 @@ def token_cells(
     if mask.ndim != 2:
         raise ValueError(f"mask must be H x W, got shape {mask.shape}")
     letterbox(*mask.shape, grid)
-    cov = cell_coverage(mask, grid)
-    cells = (cov >= rule.tau - SLACK) & (cov > SLACK)
-    if rule.dilation:
-        cells = _dilate(cells, rule.dilation) & valid_cells(mask.shape, grid)
-    return cells
+    return grid_lib.token_cells(mask, grid, rule)
 
 
 def token_mask(
