@@ -117,3 +117,14 @@ def calvin_split(tmp_path_factory):
     episodes = make_calvin_episodes(n_episodes=2, n_frames=12)
     root = tmp_path_factory.mktemp("calvin") / "training"
     return root, episodes, write_calvin_split(root, episodes)
+
+
+@pytest.fixture(scope="session")
+def sample_store(tmp_path_factory, lerobot_dataset_root, synthetic_episodes) -> Path:
+    """A complete feature store over `lerobot_dataset_root` (2 cameras, 224 px / 16x16 grid, D_T = 64, fp16
+    tokens from ground-truth masks and a colour teacher; every 7th frame has no target). Read-only."""
+    from annotate.samples import write_sample_store
+
+    root = tmp_path_factory.mktemp("store") / "features"
+    write_sample_store(root, lerobot_dataset_root, synthetic_episodes, dim=64)
+    return root

@@ -1,0 +1,136 @@
+"""Checkpoints in lerobot-train's layout, written atomically, and what `--resume` reads back.
+
+```
+RUN/checkpoints/000004/
+  pretrained_model/     config.json, model.safetensors (pi0_align, projector included), policy_pre/postprocessor*
+  training_state/       lerobot's optimizer_state.safetensors, optimizer_param_groups.json, scheduler_state.json,
+                        rng_state.safetensors, training_step.json; ours: data_state.json, ema.safetensors
+  train_config.json     the resolved TrainConfig
+RUN/checkpoints/last -> 000004
+```
+A checkpoint is written under `000004.tmp/` and renamed into place, and `last` is swapped by renaming a new
+link over it, so a run killed mid-save leaves the previous checkpoint intact and `last` pointing at it.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+from typing import Any
+
+import torch
+
+CHECKPOINTS = "checkpoints"
+LAST = "last"
+PRETRAINED = "pretrained_model"
+STATE = "training_state"
+DATA_STATE = "data_state.json"
+EMA_FILE = "ema.safetensors"
+TRAIN_CONFIG = "train_config.json"
+
+
+class RunDirError(ValueError):
+    """The run folder does not hold what the command needs (no checkpoint to resume, or a run already there)."""
+
+
+def step_dir(run: Path, step: int) -> Path:
+    return run / CHECKPOINTS / f"{step:06d}"
+
+
+def last_checkpoint(run: Path) -> Path | None:
+    link = run / CHECKPOINTS / LAST
+    return link.resolve() if link.exists() else None
+
+
+def write_json(path: Path, obj: Any) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=2, default=str)
+        f.write("\n")
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def gather_state(model, optimizer, fsdp: bool) -> tuple[dict | None, dict | None]:
+    """Full model and optimizer state dicts under FSDP (a collective: every rank calls it); None otherwise,
+    where the unwrapped policy and the optimizer are saved directly."""
+    if not fsdp:
+        return None, None
+    from torch.distributed.checkpoint.state_dict import StateDictOptions, get_state_dict
+
+    return get_state_dict(model, optimizer, options=StateDictOptions(full_state_dict=True, cpu_offload=True))
+
+
+def save_checkpoint(
+    run: Path,
+    step: int,
+    *,
+    policy,
+    optimizer,
+    scheduler,
+    preprocessor,
+    postprocessor,
+    data_state: dict,
+    train_config: dict,
+    ema: dict[str, torch.Tensor] | None = None,
+    model_state: dict | None = None,
+    optim_state: dict | None = None,
+    num_processes: int = 1,
+) -> Path:
+    """Write checkpoint `step` of `run` (main process only) and point `last` at it."""
+    from lerobot.common.train_utils import save_training_state
+    from safetensors.torch import save_file
+
+    final = step_dir(run, step)
+    tmp = final.with_name(final.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    policy.save_pretrained(tmp / PRETRAINED, state_dict=model_state)
+    preprocessor.save_pretrained(tmp / PRETRAINED)
+    postprocessor.save_pretrained(tmp / PRETRAINED)
+    save_training_state(
+        tmp,
+        step,
+        optimizer,
+        scheduler,
+        num_processes=num_processes,
+        batch_size=train_config["batch_size"],
+        optim_state_dict=optim_state,
+    )
+    if ema is not None:
+        save_file({k: v.detach().cpu().contiguous() for k, v in ema.items()}, str(tmp / STATE / EMA_FILE))
+    write_json(tmp / STATE / DATA_STATE, data_state)
+    write_json(tmp / TRAIN_CONFIG, train_config)
+    if final.exists():
+        shutil.rmtree(final)
+    os.replace(tmp, final)
+    link, new = run / CHECKPOINTS / LAST, run / CHECKPOINTS / f"{LAST}.tmp"
+    if new.is_symlink() or new.exists():
+        new.unlink()
+    new.symlink_to(final.name)
+    os.replace(new, link)
+    return final
+
+
+def load_training_state(ckpt: Path, optimizer, scheduler, model=None, fsdp: bool = False) -> dict:
+    """Restore optimizer, scheduler and RNG states from `ckpt` (RNG last: call this right before the loop)
+    and return its data state (step, micro-batches consumed, ...)."""
+    from lerobot.common.train_utils import load_training_state as lerobot_load
+    from lerobot.optim.optimizers import load_optimizer_state_dict
+
+    lerobot_load(ckpt, optimizer, scheduler, load_optimizer=not fsdp)
+    if fsdp:
+        from torch.distributed.checkpoint.state_dict import StateDictOptions, set_optimizer_state_dict
+
+        full = load_optimizer_state_dict(ckpt / STATE)
+        set_optimizer_state_dict(model, optimizer, full, options=StateDictOptions(full_state_dict=True))
+    return json.loads((ckpt / STATE / DATA_STATE).read_text())
+
+
+def load_ema(ckpt: Path) -> dict[str, torch.Tensor] | None:
+    from safetensors.torch import load_file
+
+    path = ckpt / STATE / EMA_FILE
+    return load_file(str(path)) if path.is_file() else None
