@@ -224,6 +224,12 @@ def probe_cmd(
         2000, "--max-frames", min=1, help="Frames sampled per split for features (memory)."
     ),
     seed: int = typer.Option(0, "--seed", help="Seed of the split, sampling and probe initialisation."),
+    feature_norm: str = typer.Option(
+        "none",
+        "--feature-norm",
+        help="Feature normalisation before the probe: none, "
+        "token (parameter-free LayerNorm per token) or channel (train-split z-score).",
+    ),
     device: str = typer.Option("auto", "--device", help="Torch device."),
 ) -> None:
     """Probe how recoverable the cached 3-D targets are from a frozen policy's layer-m image tokens.
@@ -252,6 +258,7 @@ def probe_cmd(
         max_frames=max_frames,
         seed=seed,
         device=device,
+        feature_norm=feature_norm,
     )
     try:
         results = probe.run(cfg)

@@ -20,7 +20,7 @@ class CheckpointError(ValueError):
 
 
 # Plugin policies that lerobot does not know by itself: importing the module registers the config type.
-PLUGIN_POLICIES = {"pi0_align": "train.policy"}
+PLUGIN_POLICIES = {"pi0_align": "train.policy.configuration_pi0_align"}
 
 
 def _register_plugin(policy_type: str) -> None:
@@ -58,8 +58,7 @@ def load_policy(path: str | Path, device: str = "auto", n_action_steps: int | No
     import json
 
     from lerobot.configs.policies import PreTrainedConfig
-    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
-    from safetensors import safe_open
+    from lerobot.policies.factory import make_pre_post_processors
 
     folder = checkpoint_dir(path)
     device = resolve_device(device)
@@ -78,19 +77,7 @@ def load_policy(path: str | Path, device: str = "auto", n_action_steps: int | No
                 f"replan every {n_action_steps} steps, but the policy predicts chunks of {cfg.chunk_size}"
             )
         cfg.n_action_steps = n_action_steps
-    cls = get_policy_class(cfg.type)
-    policy = cls.from_pretrained(folder, config=cfg)
-    with safe_open(folder / "model.safetensors", framework="pt") as f:
-        stored = set(f.keys())
-    expected = set(policy.state_dict())
-    # Tied or buffer-only keys can legitimately be absent from the file; a model key with no stored value
-    # means lerobot left it at its random initialisation.
-    missing = sorted(k for k in expected - stored if not _is_tied(policy, k, stored))
-    if missing:
-        raise CheckpointError(
-            f"{folder / 'model.safetensors'}: {len(missing)} weights of {cfg.type} are not in the "
-            f"checkpoint (e.g. {missing[:3]}); it was saved from another model"
-        )
+    policy = _build_and_load(folder, cfg)
     policy.to(device).eval()
     pre, post = make_pre_post_processors(
         cfg,
@@ -99,6 +86,50 @@ def load_policy(path: str | Path, device: str = "auto", n_action_steps: int | No
         postprocessor_overrides={"device_processor": {"device": "cpu"}},
     )
     return policy, pre, post
+
+
+def _build_and_load(folder: Path, cfg):
+    """The policy with every weight from `folder` (strict). pi0_align and tiny exported pi0 checkpoints go through
+    the training code's loader (it knows the tiny sizes); any other lerobot policy through lerobot, checked here."""
+    from lerobot.policies.factory import get_policy_class
+
+    if cfg.type == "pi0_align":
+        from train.policy.modeling_pi0_align import PI0AlignPolicy, WeightsMismatchError
+
+        try:
+            return PI0AlignPolicy.from_pretrained(folder, config=cfg)
+        except WeightsMismatchError as e:
+            raise CheckpointError(str(e)) from e
+    if cfg.type == "pi0":
+        from train.tiny import tiny_pi0, tiny_spec_of
+
+        spec = tiny_spec_of(folder)
+        if spec is not None:
+            from lerobot.policies.pi0.modeling_pi0 import PI0Policy
+
+            from train.policy.modeling_pi0_align import WeightsMismatchError, load_weights
+
+            with tiny_pi0(spec):
+                policy = PI0Policy(cfg)
+            try:
+                load_weights(policy, folder)
+            except WeightsMismatchError as e:
+                raise CheckpointError(str(e)) from e
+            return policy
+    from safetensors import safe_open
+
+    policy = get_policy_class(cfg.type).from_pretrained(folder, config=cfg)
+    with safe_open(folder / "model.safetensors", framework="pt") as f:
+        stored = set(f.keys())
+    # lerobot loads non-strictly and keeps a random value for any weight the file lacks: refuse that. A key
+    # whose tensor is shared with a stored one (tied weights) is fine.
+    missing = sorted(k for k in set(policy.state_dict()) - stored if not _is_tied(policy, k, stored))
+    if missing:
+        raise CheckpointError(
+            f"{folder / 'model.safetensors'}: {len(missing)} weights of {cfg.type} are not in the "
+            f"checkpoint (e.g. {missing[:3]}); it was saved from another model"
+        )
+    return policy
 
 
 def _is_tied(policy, key: str, stored: set[str]) -> bool:
