@@ -242,7 +242,7 @@ def _ros_messages(ts, ros1: bool):
 
 
 def _write_ros(
-    path: Path, episodes, encodings, pad, zero_stamps, ros1: bool, storage: str, edit, start_ns
+    path: Path, episodes, encodings, pad, zero_stamps, ros1: bool, storage: str, edit, start_ns, compression
 ) -> dict[str, int]:
     from rosbags.typesys import Stores, get_typestore
 
@@ -259,6 +259,11 @@ def _write_ros(
 
         plugin = {"sqlite3": StoragePlugin.SQLITE3, "mcap": StoragePlugin.MCAP}[storage]
         writer = Writer2(path, version=9, storage_plugin=plugin)
+        if compression:
+            from rosbags.rosbag2 import CompressionFormat, CompressionMode
+
+            mode = {"message": CompressionMode.MESSAGE, "file": CompressionMode.FILE}[compression]
+            writer.set_compression(mode, CompressionFormat.ZSTD)
         serialize = ts.serialize_cdr
     counts: dict[str, int] = {}
     connections: dict[str, object] = {}
@@ -293,11 +298,15 @@ def write_ros2_bag(
     zero_stamps: bool = False,
     edit: Edit | None = None,
     start_ns: int = BASE_TIME_NS,
+    compression: str | None = None,
 ) -> BagFixture:
     """A ROS 2 bag folder (`storage` "sqlite3" or "mcap") written by rosbags; `path` must not exist.
-    `pad`: bytes of row padding in raw images; `zero_stamps`: header stamps 0; `edit`: see `Edit`."""
+    `pad`: bytes of row padding in raw images; `zero_stamps`: header stamps 0; `edit`: see `Edit`;
+    `compression`: rosbag2's zstd "message" or "file" compression."""
     encodings = dict(encodings or DEFAULT_ENCODINGS)
-    counts = _write_ros(Path(path), episodes, encodings, pad, zero_stamps, False, storage, edit, start_ns)
+    counts = _write_ros(
+        Path(path), episodes, encodings, pad, zero_stamps, False, storage, edit, start_ns, compression
+    )
     return _fixture(path, f"ros2-{storage}", episodes, encodings, counts, start_ns)
 
 
@@ -312,7 +321,7 @@ def write_ros1_bag(
 ) -> BagFixture:
     """A ROS 1 `.bag` written by rosbags; `path` must not exist (options as for `write_ros2_bag`)."""
     encodings = dict(encodings or DEFAULT_ENCODINGS)
-    counts = _write_ros(Path(path), episodes, encodings, pad, zero_stamps, True, "", edit, start_ns)
+    counts = _write_ros(Path(path), episodes, encodings, pad, zero_stamps, True, "", edit, start_ns, None)
     return _fixture(path, "ros1", episodes, encodings, counts, start_ns)
 
 

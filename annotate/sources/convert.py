@@ -87,11 +87,14 @@ def quiet_encoders():
 
     level, bars = av.logging.get_level(), ds_logging.is_progress_bar_enabled()
     av.logging.set_level(av.logging.ERROR)
+    # lerobot restores FFmpeg's own stderr logger after each video; its threshold is set here too.
+    av.logging.set_libav_level(av.logging.ERROR)
     ds_logging.disable_progress_bar()
     try:
         yield
     finally:
         av.logging.set_level(level)
+        av.logging.set_libav_level(av.logging.INFO)  # FFmpeg's default
         if bars:
             ds_logging.enable_progress_bar()
 

@@ -200,14 +200,19 @@ class RosSource:
         if split.split == "marker":
             times = self._times(log, split.marker_topic)
             if not times.size:
-                raise IngestError("the marker topic has no messages", topic=split.marker_topic)
+                raise IngestError(
+                    "the marker topic has no messages" + _unread_hint(log, split.marker_topic),
+                    topic=split.marker_topic,
+                )
             starts = list(times)
             stops = [int(t) for t in starts[1:]] + [end]
             return [(int(a), b) for a, b in zip(starts, stops, strict=True) if b is None or b > a]
         clock_topic = self._topic_of(self.mapping.clock_key)
         times = self._times(log, clock_topic)
         if not times.size:
-            raise IngestError("the clock camera has no messages", topic=clock_topic)
+            raise IngestError(
+                "the clock camera has no messages" + _unread_hint(log, clock_topic), topic=clock_topic
+            )
         gap = round(split.gap_s * 1e9)
         cuts = np.flatnonzero(np.diff(times) > gap)
         # Cut halfway through each silence, so messages just before a group's first frame (an
@@ -278,7 +283,9 @@ class RosSource:
         for t in data_topics:
             if not streams[t].log_ns:
                 raise IngestError(
-                    "no messages in this episode (zero-length episode or missing stream)", topic=t
+                    "no messages in this episode (zero-length episode or missing stream)"
+                    + (_unread_hint(log, t) if window == (log.start_ns, None) else ""),
+                    topic=t,
                 )
         vectors = {}
         for role, spec in (("state", m.state), ("action", m.action)):
@@ -394,6 +401,17 @@ class RosSource:
                 return tuple(str(n) for n in names)
             return None
         return None
+
+
+def _unread_hint(log: MessageLog, topic: str) -> str:
+    """Why a topic the index counts messages on yields none (never a silent empty episode)."""
+    n = log.topics[topic].count if topic in log.topics else 0
+    if not n:
+        return ""
+    return (
+        f"; the file's index counts {n} messages on it but none could be read (a ROS 2 metadata.yaml "
+        "whose QoS disagrees with the storage does this in a compressed bag: decompress it and retry)"
+    )
 
 
 def _read_frames(

@@ -194,3 +194,9 @@ def test_frame_sets_read_every_camera_in_one_pass(ros1_bag, bag_episodes):
     np.testing.assert_array_equal(picked[2][WRIST], bag_episodes[1].frames[WRIST][11])
     with pytest.raises(ValueError, match="ascending"):
         ep.frame_sets([4, 2])
+
+
+@pytest.mark.parametrize("compression", ["message", "file"])
+def test_zstd_compressed_ros2_folder(tmp_path, bag_episodes, compression):
+    bag = write_ros2_bag(tmp_path / "zstd", bag_episodes, storage="sqlite3", compression=compression)
+    check_episodes(RosSource(bag.path, ros_mapping("gap")), bag_episodes, check_frames=False)
