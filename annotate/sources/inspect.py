@@ -80,8 +80,21 @@ def inspect_path(path: str | Path, progress=None) -> InspectReport:
             raise IngestError("folder holds no bag or MCAP file", file=path)
     else:
         files = [path]
-    with open_log(files) as log:
+    note = None
+    try:
+        log = open_log(files)
+    except IngestError as err:
+        if len(files) == 1 or "different kinds" not in err.reason:
+            raise
+        # A folder of per-episode recordings in different formats: they cannot be read as one; show one.
+        note = (
+            f"{len(files)} recordings of different kinds: {files[0].name} is shown; each file is one episode"
+        )
+        log = open_log(files[:1])
+    with log:
         report = _report(path, log, progress)
+    if note:
+        report.notes.insert(0, note)
     report.proposal, report.proposal_notes = propose_mapping(report, split_per_file=len(files) > 1)
     return report
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from annotate.samples_calvin import calvin_rel_actions, calvin_robot_obs
-from annotate.sources import detect_format, open_source
+from annotate.sources import Source, detect_format, open_source
 from annotate.sources.base import IngestError
 from annotate.sources.calvin import CalvinSource
 
@@ -15,7 +15,7 @@ def test_windows_become_episodes(calvin_split):
     root, episodes, windows = calvin_split
     assert detect_format(root) == "calvin"
     source = open_source(root)
-    assert isinstance(source, CalvinSource)
+    assert isinstance(source, CalvinSource) and isinstance(source, Source)
     eps = list(source.episodes())
     assert len(eps) == len(windows) == 2
     for ep, syn, (first, last) in zip(eps, episodes, windows, strict=True):

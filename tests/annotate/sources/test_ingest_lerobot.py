@@ -6,7 +6,7 @@ import shutil
 import numpy as np
 import pytest
 
-from annotate.sources import open_source
+from annotate.sources import Source, open_source
 from annotate.sources.base import IngestError
 from annotate.sources.lerobot import CONVERTER, LeRobotSource, _language_spans
 
@@ -19,7 +19,11 @@ def test_fixture_episodes(lerobot_dataset_root, synthetic_episodes):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     source = open_source(lerobot_dataset_root)
-    assert isinstance(source, LeRobotSource) and source.camera_keys == tuple(synthetic_episodes[0].frames)
+    assert (
+        isinstance(source, LeRobotSource)
+        and isinstance(source, Source)
+        and source.camera_keys == tuple(synthetic_episodes[0].frames)
+    )
     eps = list(source.episodes())
     assert [e.episode_index for e in eps] == [0, 1, 2, 3]
     ds = LeRobotDataset("sam3d/synthetic", root=lerobot_dataset_root, video_backend="pyav")

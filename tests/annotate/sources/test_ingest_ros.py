@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from annotate.samples_bags import BASE_TIME_NS, jpeg_roundtrip, write_ros1_bag, write_ros2_bag
-from annotate.sources import open_source
+from annotate.sources import Source, open_source
 from annotate.sources.mapping import mapping_from_dict
 from annotate.sources.ros import RosSource
 
@@ -31,7 +31,8 @@ def ros_mapping(split="gap", **sync):
 
 
 def check_episodes(source, synthetic, jpeg=(SIDE,), check_frames=True):
-    eps = list(source.episodes())
+    assert isinstance(source, Source)
+    eps = list(source.episodes())  # the source is done: each episode still reads its frames on its own
     assert [e.episode_index for e in eps] == list(range(len(synthetic)))
     for ep, syn in zip(eps, synthetic, strict=True):
         assert ep.instruction == syn.instruction and ep.fps == syn.fps and ep.length == syn.length
