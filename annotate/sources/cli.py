@@ -243,9 +243,15 @@ def run_convert(config) -> None:
             bar.update(task, description=f"episode {state['n']}")
 
         report = run(config, on_frame=lambda n: bar.advance(task, n), on_episode=on_episode)
+    dropped = sum(int(e.get("dropped_ticks", 0)) for e in report.episodes)
     console.print(
         f"wrote {len(report.episodes)} episodes, {report.frames} frames to {report.out} "
-        f"({report.fps_throughput:.1f} frames/s)",
+        f"({report.fps_throughput:.1f} frames/s)"
+        + (
+            f"; {dropped} clock ticks dropped by sync (per episode in meta/sam3d_ingest.json)"
+            if dropped
+            else ""
+        ),
         highlight=False,
     )
     for s in report.skipped:

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import heapq
 import json
+from abc import ABC, abstractmethod
 from collections.abc import Collection, Iterator, Sequence
 from contextlib import ExitStack
 from dataclasses import dataclass, field
@@ -44,7 +45,7 @@ class Message:
 
 
 @dataclass
-class MessageLog:
+class MessageLog(ABC):
     """Base of the readers: `raw()` yields (topic, log_ns, bytes) merged in log-time order."""
 
     files: tuple[Path, ...]
@@ -78,13 +79,15 @@ class MessageLog:
                     f"topic cannot be decoded: {self.topics[topic].problem}", file=self.name, topic=topic
                 )
 
+    @abstractmethod
     def raw(
         self, topics: Collection[str], start_ns: int | None = None, stop_ns: int | None = None
     ) -> Iterator[tuple[str, int, Any]]:
-        raise NotImplementedError  # overridden by each reader
+        """(topic, log_ns, undecoded message) of `topics` with `start_ns <= log time < stop_ns`, in order."""
 
+    @abstractmethod
     def decode(self, topic: str, raw: Any) -> Any:
-        raise NotImplementedError  # overridden by each reader
+        """One undecoded message of `topic` -> its message object / protobuf message / JSON dict."""
 
     def messages(
         self, topics: Collection[str], start_ns: int | None = None, stop_ns: int | None = None
