@@ -48,5 +48,8 @@ bench: install  ## run every benchmark in benchmarks/ (prints BENCH lines)
 demo: install  ## annotate and train on the bundled sample with tiny models (a few minutes on a CPU)
 	$(PY) -m annotate.demo --out $(DEMO_DIR)
 
+reproduce-libero: install  ## the paper's LIBERO chain annotate -> train -> eval -> table (SMOKE=1: tiny, CPU, offline)
+	SMOKE=$(SMOKE) PY=$(PY) bash reproduce/libero.sh
+
 clean:  ## remove build outputs (not the venv)
 	rm -rf $(DEMO_DIR) .pytest_cache build *.egg-info
