@@ -319,7 +319,7 @@ def write_report(
             else str(s.episode_index)
         )
         parts.append(
-            f"<tr><td>{link}</td><td>{s.frames}</td><td{bad}>{s.without_target} "
+            f"<tr id='row{s.episode_index}'><td>{link}</td><td>{s.frames}</td><td{bad}>{s.without_target} "
             f"({100 * s.without_target_fraction:.0f} %)</td><td>{_pct(s.mean_mask_area)}</td>"
             f"<td>{_pct(s.min_mask_area)}</td><td>{s.mean_tokens:.1f}</td><td>{len(s.subtasks)}</td>"
             f"<td>{html.escape(s.backend)} / {html.escape(s.assignment)}</td><td>{html.escape(s.note or '')}</td></tr>"

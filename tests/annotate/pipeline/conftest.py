@@ -44,12 +44,30 @@ def small_dataset(tmp_path_factory, small_episodes) -> Path:
 
 
 @pytest.fixture(scope="session")
-def two_camera_dataset(tmp_path_factory) -> Path:
-    """Four 6-frame episodes with two cameras (a non-square front and a square wrist camera)."""
-    from annotate.samples import make_episode, write_lerobot_dataset
+def two_camera_episodes():
+    """Four 6-frame episodes with two cameras (a non-square 96x128 front and a square 96x96 wrist camera)."""
+    from annotate.samples import make_episode
+
+    return [make_episode(seed=i, n_frames=6) for i in range(4)]
+
+
+@pytest.fixture(scope="session")
+def two_camera_dataset(tmp_path_factory, two_camera_episodes) -> Path:
+    from annotate.samples import write_lerobot_dataset
 
     root = tmp_path_factory.mktemp("twocam") / "ds"
-    write_lerobot_dataset(root, [make_episode(seed=i, n_frames=6) for i in range(4)])
+    write_lerobot_dataset(root, two_camera_episodes)
+    return root
+
+
+@pytest.fixture(scope="session")
+def gt_store(tmp_path_factory, two_camera_dataset, two_camera_episodes) -> Path:
+    """A store over `two_camera_dataset` whose masks are the fixture's ground truth (every 4th frame
+    recorded as 'no target'): what inspect's drawings are checked against."""
+    from annotate.samples import write_sample_store
+
+    root = tmp_path_factory.mktemp("gt") / "store"
+    write_sample_store(root, two_camera_dataset, two_camera_episodes, dim=32, drop_target_every=4)
     return root
 
 
