@@ -9,6 +9,7 @@ it. Loading is strict: a missing or extra weight is an error, never a silently r
 from __future__ import annotations
 
 import importlib
+from contextlib import nullcontext
 from pathlib import Path
 from typing import Any
 
@@ -101,21 +102,21 @@ def _build_and_load(folder: Path, cfg):
         except WeightsMismatchError as e:
             raise CheckpointError(str(e)) from e
     if cfg.type == "pi0":
+        # Built at the recorded tiny sizes when the export left `tiny_pi0.json`; every weight must load, with
+        # lerobot's key renames for checkpoints converted from openpi (a no-op for our exports).
+        from lerobot.policies.pi0.modeling_pi0 import PI0Policy
+
+        from train.policy.modeling_pi0_align import WeightsMismatchError, load_weights
         from train.tiny import tiny_pi0, tiny_spec_of
 
         spec = tiny_spec_of(folder)
-        if spec is not None:
-            from lerobot.policies.pi0.modeling_pi0 import PI0Policy
-
-            from train.policy.modeling_pi0_align import WeightsMismatchError, load_weights
-
-            with tiny_pi0(spec):
-                policy = PI0Policy(cfg)
-            try:
-                load_weights(policy, folder)
-            except WeightsMismatchError as e:
-                raise CheckpointError(str(e)) from e
-            return policy
+        with tiny_pi0(spec) if spec is not None else nullcontext():
+            policy = PI0Policy(cfg)
+        try:
+            load_weights(policy, folder, fix_keys=True)
+        except WeightsMismatchError as e:
+            raise CheckpointError(str(e)) from e
+        return policy
     from safetensors import safe_open
 
     policy = get_policy_class(cfg.type).from_pretrained(folder, config=cfg)

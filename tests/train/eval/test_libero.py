@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -154,3 +155,40 @@ def test_cli_bad_suite_and_missing_checkpoint_are_clear_errors(tmp_path):
     )
     assert r.exit_code == 1 and "no such checkpoint folder" in r.output
     assert not (tmp_path / "o" / "results.json").exists()
+
+
+def test_load_policy_reads_exports_and_training_runs_strictly(tiny_libero_policy, tmp_path):
+    """The two checkpoint kinds eval takes: a `sam3d train` run (pi0_align) and its `sam3d export` (plain pi0,
+    tiny sizes from its sidecar) hold the same pi0 weights; a checkpoint with a weight missing is refused."""
+    import torch
+    from safetensors.torch import load_file, save_file
+
+    from train.eval.policy import CheckpointError, load_policy
+    from train.export import ExportConfig
+    from train.export import run as export
+
+    plain_dir = export(ExportConfig(checkpoint=str(tiny_libero_policy), out=str(tmp_path / "plain")))
+    aligned, pre_a, _ = load_policy(tiny_libero_policy, "cpu")
+    plain, pre_p, _ = load_policy(plain_dir, "cpu", n_action_steps=5)
+    assert (
+        aligned.config.type == "pi0_align" and plain.config.type == "pi0" and plain.config.n_action_steps == 5
+    )
+    sd_a = {k: v for k, v in aligned.state_dict().items() if not k.startswith("align_projector.")}
+    sd_p = plain.state_dict()
+    assert sd_a.keys() == sd_p.keys() and all(torch.equal(sd_a[k], sd_p[k]) for k in sd_p)
+    sample = {
+        "observation.state": torch.zeros(1, 8),
+        "task": ["pick up the black bowl"],
+        "observation.images.image": torch.rand(1, 3, 256, 256),
+        "observation.images.image2": torch.rand(1, 3, 256, 256),
+    }
+    ta, tp = pre_a(dict(sample)), pre_p(dict(sample))
+    assert torch.equal(ta["observation.language.tokens"], tp["observation.language.tokens"])
+
+    broken = tmp_path / "broken"
+    shutil.copytree(plain_dir, broken)
+    weights = load_file(str(broken / "model.safetensors"))
+    weights.pop(next(k for k in weights if "action_out_proj" in k))
+    save_file(weights, str(broken / "model.safetensors"))
+    with pytest.raises(CheckpointError, match="missing"):
+        load_policy(broken, "cpu")
