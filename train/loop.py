@@ -33,6 +33,7 @@ from train.metrics import Metrics, plot_loss_curve
 from train.policy.configuration_pi0_align import PI0AlignConfig
 from train.policy.modeling_pi0_align import PROJECTOR_PREFIX, PI0AlignPolicy, load_weights
 from train.presets import TINY_TOKENIZER, TrainConfig
+from train.tiny import make_tiny_tokenizer
 
 
 def run(cfg: TrainConfig) -> Path:
@@ -53,6 +54,11 @@ def run(cfg: TrainConfig) -> Path:
     else:
         policy_cfg = build_policy_config(cfg, store.manifest, ds_meta, run_dir)
     check_store(store.manifest, policy_cfg, ds_meta, store)
+    # Only now, with the inputs known good, does anything get written.
+    run_dir.mkdir(parents=True, exist_ok=True)
+    if resume_from is None and cfg.policy.tokenizer_name == TINY_TOKENIZER:
+        tokenizer = make_tiny_tokenizer(list(ds_meta.tasks.index), cfg.policy.tiny.vocab_size)
+        tokenizer.save_pretrained(policy_cfg.tokenizer_name)
     if cfg.ema_decay is not None and cfg.fsdp:
         raise StoreMismatchError("EMA is kept on full (unsharded) weights; use it without --fsdp")
 
@@ -195,7 +201,6 @@ def resolve_run_dir(run_dir: Path, cfg: TrainConfig) -> Path | None:
                 f"{run_dir} already holds a training run; pass --resume to continue it "
                 "or choose another --out"
             )
-        run_dir.mkdir(parents=True, exist_ok=True)
         return None
     if last is None:
         raise ckpt_io.RunDirError(
@@ -225,17 +230,14 @@ def build_policy_config(cfg: TrainConfig, manifest, ds_meta, run_dir: Path) -> P
     from lerobot.utils.constants import ACTION, OBS_STATE
     from lerobot.utils.feature_utils import dataset_to_policy_features
 
-    from train.tiny import make_tiny_tokenizer
-
     feats = dataset_to_policy_features(ds_meta.features)
     inputs = {k: feats[k] for k in policy_cameras(manifest, ds_meta) if k in feats}
     inputs[OBS_STATE] = feats[OBS_STATE]
     p = cfg.policy
-    tokenizer = p.tokenizer_name
-    if tokenizer == TINY_TOKENIZER:
-        tok_dir = run_dir / "tokenizer"
-        make_tiny_tokenizer(list(ds_meta.tasks.index), p.tiny.vocab_size).save_pretrained(tok_dir)
-        tokenizer = str(tok_dir.resolve())
+    # The tiny preset's local tokenizer is written into the run folder once the store has been checked.
+    tokenizer = (
+        str((run_dir / "tokenizer").resolve()) if p.tokenizer_name == TINY_TOKENIZER else p.tokenizer_name
+    )
     return PI0AlignConfig(
         input_features=inputs,
         output_features={ACTION: feats[ACTION]},

@@ -111,7 +111,7 @@ def test_mismatching_store_is_refused_before_training(
     out = tmp_path / "run"
     with pytest.raises(StoreMismatchError, match=expect.replace("[", r"\[").replace("]", r"\]")):
         run(tiny_cfg(root, out, steps=1))
-    assert not (out / "checkpoints").exists() and not (out / "metrics.jsonl").exists()
+    assert not out.exists()  # refused before anything was written
 
 
 def test_camera_order_of_a_resumed_policy_must_match(

@@ -137,3 +137,15 @@ def test_bf16_gradient_checkpointing_and_ema(tmp_path, sample_store, tiny_cfg):
     # EMA (decay 0.5, two updates) is not the last weights: it keeps part of the earlier ones.
     k = "align_projector.3.weight"
     assert not torch.equal(ema[k], raw[k])
+
+    # `sam3d export` takes the EMA weights by default when the run kept them (as openpi evaluates EMA).
+    from train.export import ExportConfig
+    from train.export import run as export
+
+    plain = load_file(
+        str(export(ExportConfig(checkpoint=str(out), out=str(tmp_path / "exp"))) / "model.safetensors")
+    )
+    name = next(k for k in ema if not k.startswith("align_projector"))
+    assert torch.equal(plain[name], ema[name].to(plain[name].dtype)) and not torch.equal(
+        plain[name], raw[name]
+    )
