@@ -74,7 +74,7 @@ def build_steps(cfg: AnnotateConfig, paths: ModelPaths, grid: StudentGrid = Stud
     from annotate.grounding.step import GroundingConfig, GroundingStep
     from annotate.subtasks.cli import SubtasksConfig, UsageError, build_decomposer
     from annotate.subtasks.temporal import AssignmentConfig
-    from annotate.teacher import TargetConfig, load_teacher
+    from annotate.teacher import TargetConfig, TeacherStep, load_teacher
 
     hf_logging.disable_progress_bar()
     scfg = SubtasksConfig(
@@ -120,4 +120,4 @@ def build_steps(cfg: AnnotateConfig, paths: ModelPaths, grid: StudentGrid = Stud
     tcfg = TargetConfig(
         input_mode=cfg.teacher_mode, projection=cfg.teacher_projection, batch_size=cfg.batch_size
     )
-    return [subtasks, grounding, Teacher(teacher, tcfg, grid)]
+    return [subtasks, grounding, Teacher(TeacherStep(teacher, tcfg, grid))]

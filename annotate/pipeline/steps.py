@@ -222,6 +222,20 @@ class TeacherTokens:
     token_masks: np.ndarray  # R L bool (crop mode may drop cells outside the crop window)
 
 
+class _DecodedFrames:
+    """A `FramesEpisode` over frames already decoded (the teacher step would otherwise decode again)."""
+
+    def __init__(self, work: EpisodeWork):
+        self.episode_index = work.episode_index
+        self.camera_keys = tuple(work.cameras)
+        self.length = len(next(iter(work.frames.values())))
+        self._frames = work.frames
+
+    def frames(self, camera: str, indices=None):
+        video = self._frames[camera]
+        return iter(video if indices is None else (video[i] for i in indices))
+
+
 @dataclass(frozen=True)
 class Teacher:
     name: ClassVar[str] = "teacher"
@@ -229,24 +243,20 @@ class Teacher:
     needs: ClassVar[tuple[str, ...]] = ("grounding",)
     cached: ClassVar[bool] = False
 
-    teacher: Any  # annotate.teacher.Teacher
-    config: Any  # annotate.teacher.TargetConfig
-    grid: StudentGrid = StudentGrid()
+    step: Any  # annotate.teacher.TeacherStep
+
+    @property
+    def teacher(self):
+        return self.step.teacher
 
     def spec(self):
-        return self.teacher.spec(self.config)
+        return self.step.spec()
 
     def record(self) -> StepRecord:
-        from dataclasses import asdict
-
-        cfg = {
-            "target": asdict(self.config),
-            "spec": self.spec().model_dump(mode="json"),
-            "grid": self.grid.model_dump(),
-        }
+        cfg = self.step.config()
         return StepRecord(
             name=self.name,
-            version=self.version,
+            version=f"{self.version}+{self.step.version}",
             config=cfg,
             config_hash=config_hash(cfg),
             model_ids=[self.teacher.info.name],
@@ -255,16 +265,20 @@ class Teacher:
 
     def run(self, work: EpisodeWork) -> StepOutput:
         g: Grounded = work.outputs["grounding"]
-        frames, masks, names = [], [], []
-        for row in g.rows:
-            frames.append(work.frames[row["camera"]][row["frame_index"]])
-            names.append(f"episode {row['episode_index']} frame {row['frame_index']} camera {row['camera']}")
-            if self.config.input_mode == "crop" and row["has_target"]:
-                masks.append(codec.rle_decode(row["mask_rle"], (row["mask_height"], row["mask_width"])))
-            else:
-                masks.append(None)
+        cams, n_v = tuple(work.cameras), len(work.cameras)
+        per_cam = g.token_masks.reshape(-1, n_v, g.token_masks.shape[-1])  # T V L: rows are (frame, camera)
+        token_masks = {c: per_cam[:, v] for v, c in enumerate(cams)}
+        masks = None
+        if self.step.target_config.input_mode == "crop":
+            masks = {c: [None] * len(per_cam) for c in cams}
+            for row in g.rows:
+                if row["has_target"]:
+                    masks[row["camera"]][row["frame_index"]] = codec.rle_decode(
+                        row["mask_rle"], (row["mask_height"], row["mask_width"])
+                    )
         t0 = time.perf_counter()
-        out = self.teacher.targets(frames, g.token_masks, self.grid, self.config, masks=masks, names=names)
+        out = self.step.run(_DecodedFrames(work), token_masks, masks, cams)
         seconds = time.perf_counter() - t0
         ran = int(g.token_masks.any(axis=1).sum())  # frames without object tokens never reach the network
-        return StepOutput(TeacherTokens(out.tokens, out.token_mask), {"teacher": ran}, {"teacher": seconds})
+        tokens = TeacherTokens(out.row_tokens, out.token_mask.reshape(-1, out.token_mask.shape[-1]))
+        return StepOutput(tokens, {"teacher": ran}, {"teacher": seconds})

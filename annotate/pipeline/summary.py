@@ -78,7 +78,11 @@ class RunTotals:
 
     def rates(self) -> dict[str, float]:
         """camera-frames per second of each stage (its own time, not the wall)."""
-        return {k: self.frames_by_stage[k] / s for k in STAGES if (s := self.seconds.get(k, 0.0)) > 0}
+        return {
+            k: self.frames_by_stage[k] / s
+            for k in STAGES
+            if (s := self.seconds.get(k, 0.0)) > 0 and self.frames_by_stage[k] > 0
+        }
 
 
 def build_summary(
@@ -129,9 +133,12 @@ def format_summary(s: dict[str, Any]) -> str:
 
 
 class Progress:
-    """A rich progress display: episodes with ETA, and each stage's rate in camera-frames/s."""
+    """A rich display: the episodes bar with elapsed time and ETA, and under it each stage's rate in
+    camera-frames per second of its own time (which stage is the bottleneck)."""
 
     def __init__(self, total: int, enabled: bool = True):
+        from rich.console import Group
+        from rich.live import Live
         from rich.progress import (
             BarColumn,
             MofNCompleteColumn,
@@ -140,28 +147,30 @@ class Progress:
             TimeRemainingColumn,
         )
         from rich.progress import Progress as RichProgress
+        from rich.text import Text
 
         self.bar = RichProgress(
-            TextColumn("{task.description}"),
+            TextColumn("episodes"),
             BarColumn(),
             MofNCompleteColumn(),
             TimeElapsedColumn(),
             TextColumn("eta"),
             TimeRemainingColumn(),
-            TextColumn("{task.fields[rates]}"),
-            disable=not enabled,
-            transient=False,
         )
-        self.task = self.bar.add_task("episodes", total=total, rates="")
+        self.task = self.bar.add_task("episodes", total=total)
+        self.rates = Text("stages: waiting for the first episode", style="dim")
+        self.live = Live(Group(self.bar, self.rates), refresh_per_second=4) if enabled and total else None
 
     def __enter__(self) -> Progress:
-        self.bar.__enter__()
+        if self.live is not None:
+            self.live.__enter__()
         return self
 
     def __exit__(self, *exc) -> None:
-        self.bar.__exit__(*exc)
+        if self.live is not None:
+            self.live.__exit__(*exc)
 
     def update(self, totals: RunTotals) -> None:
         rates = totals.rates()
-        text = "  ".join(f"{k} {v:.1f}/s" for k, v in rates.items())
-        self.bar.update(self.task, completed=totals.episodes, rates=text)
+        self.rates.plain = "camera-frames/s  " + "  ".join(f"{k} {v:.1f}" for k, v in rates.items())
+        self.bar.update(self.task, completed=totals.episodes)
