@@ -102,8 +102,7 @@ def _build_and_load(folder: Path, cfg):
         except WeightsMismatchError as e:
             raise CheckpointError(str(e)) from e
     if cfg.type == "pi0":
-        # Built at the recorded tiny sizes when the export left `tiny_pi0.json`; every weight must load, with
-        # lerobot's key renames for checkpoints converted from openpi (a no-op for our exports).
+        # Built at the recorded tiny sizes when the export left `tiny_pi0.json`; every weight must load.
         from lerobot.policies.pi0.modeling_pi0 import PI0Policy
 
         from train.policy.modeling_pi0_align import WeightsMismatchError, load_weights
@@ -113,9 +112,12 @@ def _build_and_load(folder: Path, cfg):
         with tiny_pi0(spec) if spec is not None else nullcontext():
             policy = PI0Policy(cfg)
         try:
-            load_weights(policy, folder, fix_keys=True)
-        except WeightsMismatchError as e:
-            raise CheckpointError(str(e)) from e
+            load_weights(policy, folder)
+        except WeightsMismatchError:
+            try:  # a checkpoint converted from openpi: lerobot's key renames (noisy, so only when needed)
+                load_weights(policy, folder, fix_keys=True)
+            except WeightsMismatchError as e:
+                raise CheckpointError(str(e)) from e
         return policy
     from safetensors import safe_open
 
