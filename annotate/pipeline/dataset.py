@@ -91,6 +91,17 @@ def ensure_lerobot(
         return None, dataset, "lerobot", dataset
     src = Path(dataset).resolve()
     ref_kind = "calvin" if kind == "calvin" else _ros_kind(src)
+    if mapping is not None and not Path(mapping).is_file():
+        from annotate.pipeline.config import ConfigError
+
+        raise ConfigError(
+            f"--mapping {mapping}: no such file (write one with `sam3d ingest inspect {dataset} "
+            "--mapping-out mapping.toml`)"
+        )
+    if kind == "ros" and mapping is None:
+        from annotate.sources import open_source
+
+        open_source(src, None)  # raises ingest's message: how to propose a mapping
     target = out / layout.DATASET_DIR
     key = {
         "source": str(src),
@@ -98,21 +109,29 @@ def ensure_lerobot(
         "mapping": None if mapping is None else Path(mapping).read_text(),
     }
     marker = out / CONVERSION_KEY
-    if (target / "meta" / "info.json").is_file() and marker.is_file():
+
+    def converted() -> bool:
         try:
-            if json.loads(marker.read_text()) == key:
-                return target, None, ref_kind, layout.DATASET_DIR
-        except ValueError:
-            pass
+            return (target / "meta" / "info.json").is_file() and json.loads(marker.read_text()) == key
+        except (OSError, ValueError):
+            return False
+
+    if converted():
+        return target, None, ref_kind, layout.DATASET_DIR
     if not convert:
         return None, None, ref_kind, layout.DATASET_DIR
+    from annotate.pipeline.journal import journal_lock
     from annotate.sources.convert import ConvertConfig
     from annotate.sources.convert import run as convert_run
     from schemas.store import atomic_write
 
-    echo(f"converting {src} into a LeRobot v3 dataset at {target} (once; reruns reuse it)")
-    convert_run(ConvertConfig(src=str(src), out=target, mapping=mapping, overwrite=target.exists()))
-    atomic_write(marker, (json.dumps(key, indent=1) + "\n").encode())
+    # Under the store's lock: shards of a job array starting together convert once; the others wait,
+    # then find the conversion done.
+    with journal_lock(out):
+        if not converted():
+            echo(f"converting {src} into a LeRobot v3 dataset at {target} (once; reruns reuse it)")
+            convert_run(ConvertConfig(src=str(src), out=target, mapping=mapping, overwrite=target.exists()))
+            atomic_write(marker, (json.dumps(key, indent=1) + "\n").encode())
     return target, None, ref_kind, layout.DATASET_DIR
 
 

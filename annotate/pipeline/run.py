@@ -241,7 +241,8 @@ def finish(
         totals,
         {"verify": report.exit_code, "complete": complete, "config": cfg.to_json_dict()},
     )
-    atomic_write(out / SUMMARY, (json.dumps(summary, indent=1) + "\n").encode())
+    with journal.journal_lock(out):  # shards finishing together: one summary write at a time
+        atomic_write(out / SUMMARY, (json.dumps(summary, indent=1) + "\n").encode())
     echo(format_summary(summary))
     verdict = {0: "complete", 3: "incomplete (resumable)", 1: "CORRUPT"}[report.exit_code]
     echo(f"sam3d verify {out}: {verdict} ({report.episodes_done}/{report.episodes_planned} episodes)")

@@ -175,33 +175,30 @@ def test_default_preset_needs_a_teacher(tmp_path, small_dataset):
     failed(code, output, out, "--teacher", "sam3d teacher convert")
 
 
-# 16
-def test_bag_without_mapping(tmp_path):
+@pytest.fixture(scope="module")
+def tiny_bag(tmp_path_factory) -> Path:
     from annotate.samples import make_episode
     from annotate.samples_bags import write_ros1_bag
 
-    bag = tmp_path / "run.bag"
+    bag = tmp_path_factory.mktemp("bag") / "run.bag"
     write_ros1_bag(
         bag,
         [make_episode(seed=0, n_frames=4, cameras={"observation.images.front": (32, 32)})],
         encodings={"observation.images.front": "rgb8"},
     )
+    return bag
+
+
+# 16
+def test_bag_without_mapping(tmp_path, tiny_bag):
     out = tmp_path / "store"
-    code, output = annotate(str(bag), "--out", str(out), "--preset", "tiny")
-    failed(code, output, out, str(bag), "--mapping", "sam3d ingest inspect")
+    code, output = annotate(str(tiny_bag), "--out", str(out), "--preset", "tiny")
+    failed(code, output, out, str(tiny_bag), "--mapping", "sam3d ingest inspect")
+    assert not out.exists()
 
 
 # 17
-def test_mapping_naming_a_missing_topic(tmp_path):
-    from annotate.samples import make_episode
-    from annotate.samples_bags import write_ros1_bag
-
-    bag = tmp_path / "run.bag"
-    write_ros1_bag(
-        bag,
-        [make_episode(seed=0, n_frames=4, cameras={"observation.images.front": (32, 32)})],
-        encodings={"observation.images.front": "rgb8"},
-    )
+def test_mapping_naming_a_missing_topic(tmp_path, tiny_bag):
     mapping = tmp_path / "m.toml"
     mapping.write_text(
         '[[cameras]]\ntopic = "/camera/nope/image_raw"\nkey = "observation.images.front"\n'
@@ -209,7 +206,7 @@ def test_mapping_naming_a_missing_topic(tmp_path):
         '[instruction]\ntopic = "/instruction"\n'
     )
     out = tmp_path / "store"
-    code, output = annotate(str(bag), "--out", str(out), "--preset", "tiny", "--mapping", str(mapping))
+    code, output = annotate(str(tiny_bag), "--out", str(out), "--preset", "tiny", "--mapping", str(mapping))
     failed(code, output, out, "/camera/nope/image_raw")
     assert not (out / "dataset").exists()  # the conversion is atomic: nothing half-written
 
@@ -293,6 +290,16 @@ def test_dry_run_unknown_gpu(tmp_path, small_dataset):
         str(small_dataset), "--out", str(out), "--preset", "tiny", "--dry-run", "--gpu", "tpu"
     )
     failed(code, output, out, "--gpu 'tpu'", "h100")
+    assert not out.exists()
+
+
+# 25
+def test_mapping_file_missing(tmp_path, tiny_bag):
+    out = tmp_path / "store"
+    code, output = annotate(
+        str(tiny_bag), "--out", str(out), "--preset", "tiny", "--mapping", str(tmp_path / "none.toml")
+    )
+    failed(code, output, out, "none.toml", "no such file", "sam3d ingest inspect")
     assert not out.exists()
 
 
