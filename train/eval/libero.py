@@ -65,7 +65,6 @@ class LiberoEvalConfig:
             "num_steps_wait": le.NUM_STEPS_WAIT,
             "seed": self.seed,
             "resolution": self.resolution,
-            "input_size": 224,
             "full_protocol": full,
         }
 
@@ -93,7 +92,8 @@ def run(cfg: LiberoEvalConfig, policy: Policy | None = None) -> dict[str, Any]:
 
         policy = LerobotRunner(*load_policy(cfg.policy, cfg.device, n_action_steps=cfg.replan_steps))
     cfg.out.mkdir(parents=True, exist_ok=True)
-    settings = cfg.settings()
+    # The policy's own input size (pi0 resizes the 256 px renders to it: 224 for pi0).
+    settings = cfg.settings() | {"input_size": getattr(policy, "input_size", None)}
     journal = EpisodeJournal(cfg.out / "episodes.jsonl", settings)
     plan: dict[str, list[le.TaskSpec]] = {}
     for suite in cfg.suites:

@@ -156,6 +156,9 @@ class LerobotRunner:
         self.policy, self.pre, self.post = policy, preprocessor, postprocessor
         self.env_pre, self.env_post = LiberoEnvConfig().get_env_processors()
         self.action_dim = action_dim
+        self.input_size = (
+            int(policy.config.image_resolution[0]) if hasattr(policy.config, "image_resolution") else None
+        )
 
     def reset(self) -> None:
         self.policy.reset()

@@ -90,6 +90,7 @@ class SpyRunner:
 
     def __init__(self, runner):
         self.runner, self.observations, self.actions, self.chunks = runner, [], [], 0
+        self.input_size = runner.input_size
         predict = runner.policy.predict_action_chunk
 
         def counted(batch, **kw):

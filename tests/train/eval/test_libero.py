@@ -59,6 +59,7 @@ def test_eval_runs_a_real_libero_task_and_writes_json_table_video(libero_eval_ru
     ep = suite["tasks"][0]["episodes"][0]
     assert ep["init_state"] == 0 and (ep["steps"] == 7 or ep["success"]) and len(spy.actions) == ep["steps"]
     assert on_disk["settings"]["full_protocol"] is False and on_disk["settings"]["replan_steps"] == 5
+    assert on_disk["settings"]["input_size"] == 224
     assert len(on_disk["settings"]["policy_sha256"]) == 64
     table = (out / "table.md").read_text()
     assert "| SAM3D-VLA (paper) | 99.2 | 99.7 | 99.1 | 98.4 | 99.1 |" in table
