@@ -177,6 +177,19 @@ def run(cfg: CalvinEvalConfig) -> dict[str, Any]:
     policy = CalvinRunner(*load_policy(cfg.policy, cfg.device, n_action_steps=cfg.replan))
     env = get_env(cfg.dataset / "validation", show_gui=False)
     cfg.out.mkdir(parents=True, exist_ok=True)
+    settings = {
+        "policy": str(cfg.policy.resolve()),
+        "dataset": str(cfg.dataset.resolve()),
+        "ep_len": cfg.ep_len,
+        "replan": cfg.replan,
+    }
+    # A rerun resumes the chains in `chains.jsonl` only under the same settings (no mixing of two protocols).
+    settings_file = cfg.out / "settings.json"
+    if settings_file.exists() and json.loads(settings_file.read_text()) != settings:
+        raise ValueError(
+            f"{settings_file}: an evaluation with other settings is already in {cfg.out}; use another --out"
+        )
+    atomic_write_text(settings_file, json.dumps(settings, indent=1) + "\n")
     journal = cfg.out / "chains.jsonl"
     done: dict[int, int] = {}
     if journal.exists():

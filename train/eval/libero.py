@@ -56,7 +56,7 @@ class LiberoEvalConfig:
             and self.replan_steps == 5
         )
         return {
-            "policy": str(self.policy),
+            "policy": str(Path(self.policy).resolve()),
             "policy_sha256": _weights_digest(self.policy),
             "trials_per_task": self.trials,
             "tasks": list(self.tasks) if self.tasks is not None else "all",
