@@ -85,8 +85,10 @@ def test_sigkill_at_random_moments_then_resume(tmp_path, small_dataset, referenc
     phases = []
     for i in range(10):
         out = tmp_path / f"kill{i}"
-        # Anywhere from half-way through start-up to the end: the kills land mostly in the work itself.
-        moment = rng.uniform(0.5 * (startup or 0.0), duration)
+        # From half-way through start-up to the end, one random moment in each tenth of that span
+        # (stratified, so the kills spread over start-up, the episodes and the final verify).
+        lo = 0.5 * (startup or 0.0)
+        moment = lo + (i + rng.random()) / 10 * (duration - lo)
         p = start(out)
         time.sleep(moment)
         # ProcessLookupError: it finished first (forkserver children are reaped by the server).
