@@ -138,15 +138,15 @@ def test_cli_errors_name_the_problem(tmp_path, probe_case):
 
     store, run_dir = probe_case
     r = CliRunner().invoke(app, ["probe", "--policy", str(run_dir), "--cache", str(tmp_path / "nostore")])
-    assert r.exit_code == 1 and "nostore" in r.output and "no such feature store" in r.output
+    assert r.exit_code == 2 and "nostore" in r.output and "no such feature store" in r.output
     r = CliRunner().invoke(
         app, ["probe", "--policy", f"x={run_dir}", "--policy", f"x={run_dir}", "--cache", str(store)]
     )
-    assert r.exit_code == 1 and "names must differ" in r.output
+    assert r.exit_code == 2 and "names must differ" in r.output
     r = CliRunner().invoke(
         app, ["probe", "--policy", str(tmp_path), "--cache", str(store), "--out", str(tmp_path / "o")]
     )
-    assert r.exit_code == 1 and "not a policy checkpoint" in r.output and not (tmp_path / "o").exists()
+    assert r.exit_code == 2 and "not a policy checkpoint" in r.output and not (tmp_path / "o").exists()
 
 
 @pytest.mark.slow

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import typer
 
-EXIT_BAD_INPUT = 1
+EXIT_BAD_INPUT = 2
 EXIT_UNAVAILABLE = 4
 
 eval_app = typer.Typer(

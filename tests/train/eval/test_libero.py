@@ -138,7 +138,7 @@ def test_cli_bad_suite_and_missing_checkpoint_are_clear_errors(tmp_path):
 
     runner = CliRunner()
     r = runner.invoke(app, ["eval", "libero", "--policy", str(tmp_path), "--suite", "long"])
-    assert r.exit_code == 1 and "--suite 'long'" in r.output
+    assert r.exit_code == 2 and "--suite 'long'" in r.output
     r = runner.invoke(
         app,
         [
@@ -154,7 +154,7 @@ def test_cli_bad_suite_and_missing_checkpoint_are_clear_errors(tmp_path):
             str(tmp_path / "o"),
         ],
     )
-    assert r.exit_code == 1 and "no such checkpoint folder" in r.output
+    assert r.exit_code == 2 and "no such checkpoint folder" in r.output
     assert not (tmp_path / "o" / "results.json").exists()
 
 
