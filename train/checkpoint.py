@@ -27,6 +27,7 @@ LAST = "last"
 PRETRAINED = "pretrained_model"
 STATE = "training_state"
 DATA_STATE = "data_state.json"
+RANK_RNG = "rng_state_rank{rank}.safetensors"
 EMA_FILE = "ema.safetensors"
 TRAIN_CONFIG = "train_config.json"
 
@@ -37,6 +38,29 @@ class RunDirError(ValueError):
 
 def step_dir(run: Path, step: int) -> Path:
     return run / CHECKPOINTS / f"{step:06d}"
+
+
+def tmp_dir(run: Path, step: int) -> Path:
+    """Where checkpoint `step` is assembled before its rename into place."""
+    final = step_dir(run, step)
+    return final.with_name(final.name + ".tmp")
+
+
+def begin_checkpoint(run: Path, step: int) -> Path:
+    """Main process: an empty assembly folder for checkpoint `step` (other ranks then add their RNG state)."""
+    tmp = tmp_dir(run, step)
+    shutil.rmtree(tmp, ignore_errors=True)
+    (tmp / STATE).mkdir(parents=True)
+    return tmp
+
+
+def save_rank_rng(tmp: Path, rank: int) -> None:
+    """Ranks > 0 keep their own RNG state (their noise differs from rank 0's); rank 0's is lerobot's file."""
+    if rank > 0:
+        from lerobot.utils.random_utils import flatten_dict, serialize_rng_state
+        from safetensors.torch import save_file
+
+        save_file(flatten_dict(serialize_rng_state()), str(tmp / STATE / RANK_RNG.format(rank=rank)))
 
 
 def last_checkpoint(run: Path) -> Path | None:
@@ -80,13 +104,12 @@ def save_checkpoint(
     optim_state: dict | None = None,
     num_processes: int = 1,
 ) -> Path:
-    """Write checkpoint `step` of `run` (main process only) and point `last` at it."""
+    """Write checkpoint `step` of `run` into its assembly folder (main process only, after `begin_checkpoint`),
+    rename it into place and point `last` at it."""
     from lerobot.common.train_utils import save_training_state
     from safetensors.torch import save_file
 
-    final = step_dir(run, step)
-    tmp = final.with_name(final.name + ".tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
+    final, tmp = step_dir(run, step), tmp_dir(run, step)
     policy.save_pretrained(tmp / PRETRAINED, state_dict=model_state)
     preprocessor.save_pretrained(tmp / PRETRAINED)
     postprocessor.save_pretrained(tmp / PRETRAINED)
@@ -114,19 +137,31 @@ def save_checkpoint(
     return final
 
 
-def load_training_state(ckpt: Path, optimizer, scheduler, model=None, fsdp: bool = False) -> dict:
+def load_training_state(
+    ckpt: Path, optimizer, scheduler, model=None, fsdp: bool = False, rank: int = 0, world: int = 1
+) -> dict:
     """Restore optimizer, scheduler and RNG states from `ckpt` (RNG last: call this right before the loop)
     and return its data state (step, micro-batches consumed, ...)."""
     from lerobot.common.train_utils import load_training_state as lerobot_load
     from lerobot.optim.optimizers import load_optimizer_state_dict
+    from lerobot.utils.random_utils import deserialize_rng_state, unflatten_dict
+    from safetensors.torch import load_file
 
+    data = json.loads((ckpt / STATE / DATA_STATE).read_text())
+    if data.get("world_size", 1) != world:
+        raise RunDirError(
+            f"{ckpt}: written by {data.get('world_size', 1)} processes, resumed with {world}; the "
+            "data position and the per-process RNG are per process, so resume with the same number"
+        )
     lerobot_load(ckpt, optimizer, scheduler, load_optimizer=not fsdp)
+    if rank > 0:
+        deserialize_rng_state(unflatten_dict(load_file(str(ckpt / STATE / RANK_RNG.format(rank=rank)))))
     if fsdp:
         from torch.distributed.checkpoint.state_dict import StateDictOptions, set_optimizer_state_dict
 
         full = load_optimizer_state_dict(ckpt / STATE)
         set_optimizer_state_dict(model, optimizer, full, options=StateDictOptions(full_state_dict=True))
-    return json.loads((ckpt / STATE / DATA_STATE).read_text())
+    return data
 
 
 def load_ema(ckpt: Path) -> dict[str, torch.Tensor] | None:

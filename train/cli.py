@@ -7,6 +7,7 @@ does not hold what the flags say, a checkpoint whose weights don't match), with 
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import typer
@@ -28,6 +29,7 @@ def _user_errors() -> tuple[type[Exception], ...]:
     from train.checkpoint import RunDirError
     from train.data import StoreMismatchError
     from train.export import ExportError
+    from train.loop import SetupError
     from train.policy.modeling_pi0_align import WeightsMismatchError
 
     return (
@@ -37,6 +39,7 @@ def _user_errors() -> tuple[type[Exception], ...]:
         ExportError,
         StoreError,
         IncompatibleStoreError,
+        SetupError,
     )
 
 
@@ -147,7 +150,8 @@ def train(
         run_dir = run(cfg)
     except _user_errors() as e:
         raise _fail(str(e)) from e
-    typer.echo(f"trained {cfg.steps} steps: {run_dir}")
+    if os.environ.get("RANK", "0") == "0":  # one line under torchrun, not one per process
+        typer.echo(f"trained {cfg.steps} steps: {run_dir}")
 
 
 @export_app.command("export")

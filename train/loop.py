@@ -20,7 +20,6 @@ from train import checkpoint as ckpt_io
 from train.data import (
     EpochSampler,
     SeededItems,
-    StoreMismatchError,
     TargetJoin,
     check_store,
     color_jitter,
@@ -54,19 +53,26 @@ def run(cfg: TrainConfig) -> Path:
     else:
         policy_cfg = build_policy_config(cfg, store.manifest, ds_meta, run_dir)
     check_store(store.manifest, policy_cfg, ds_meta, store)
-    # Only now, with the inputs known good, does anything get written.
-    run_dir.mkdir(parents=True, exist_ok=True)
-    if resume_from is None and cfg.policy.tokenizer_name == TINY_TOKENIZER:
-        tokenizer = make_tiny_tokenizer(list(ds_meta.tasks.index), cfg.policy.tiny.vocab_size)
-        tokenizer.save_pretrained(policy_cfg.tokenizer_name)
     if cfg.ema_decay is not None and cfg.fsdp:
-        raise StoreMismatchError("EMA is kept on full (unsharded) weights; use it without --fsdp")
-
+        raise SetupError("EMA is kept on full (unsharded) weights; use it without --fsdp")
     accelerator = make_accelerator(cfg)
+    if cfg.fsdp and accelerator.distributed_type.name != "FSDP":
+        # accelerate quietly falls back to DDP (or one process) where FSDP can't run; say so instead.
+        raise SetupError(
+            f"--fsdp needs CUDA processes under torchrun/accelerate launch; this is "
+            f"{accelerator.distributed_type.name} on {accelerator.device}"
+        )
+    # Only now, with the inputs known good, does anything get written.
+    if accelerator.is_main_process:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        if resume_from is None and cfg.policy.tokenizer_name == TINY_TOKENIZER:
+            tokenizer = make_tiny_tokenizer(list(ds_meta.tasks.index), cfg.policy.tiny.vocab_size)
+            tokenizer.save_pretrained(policy_cfg.tokenizer_name)
+    accelerator.wait_for_everyone()
     main = accelerator.is_main_process
     log0 = tqdm.write if main else (lambda *_: None)  # rank-0 logging, one place
     policy_cfg.device = accelerator.device.type
-    set_seed(cfg.seed)
+    set_seed(cfg.seed)  # the same initialisation on every process
     policy = PI0AlignPolicy(policy_cfg)
     if resume_from is not None:
         load_weights(policy, resume_from / ckpt_io.PRETRAINED)
@@ -74,6 +80,7 @@ def run(cfg: TrainConfig) -> Path:
         # Every base weight must load; only the new projector may be missing from a pi0 checkpoint.
         load_weights(policy, cfg.init, allow_missing=(PROJECTOR_PREFIX,), fix_keys=True)
     preprocessor, postprocessor = make_pi0_align_pre_post_processors(policy_cfg, ds_meta.stats)
+    set_seed(cfg.seed + accelerator.process_index)  # but each process its own noise and flow times
 
     fps = ds_meta.fps
     dataset = LeRobotDataset(
@@ -98,8 +105,8 @@ def run(cfg: TrainConfig) -> Path:
     )
     per_epoch = len(sampler.order(0)) // cfg.batch_size
     if per_epoch == 0:
-        raise StoreMismatchError(
-            f"{len(dataset)} frames per process is less than one batch of {cfg.batch_size}"
+        raise SetupError(
+            f"{len(sampler.order(0))} frames per process, less than one batch of {cfg.batch_size}"
         )
 
     optimizer = torch.optim.AdamW(
@@ -111,7 +118,8 @@ def run(cfg: TrainConfig) -> Path:
 
     state = {"step": 0, "micro_batches": 0}
     if resume_from is not None:  # last: restoring the RNG must be the final thing before the loop
-        state = ckpt_io.load_training_state(resume_from, optimizer, scheduler, model, fsdp=cfg.fsdp)
+        rank, world = accelerator.process_index, accelerator.num_processes
+        state = ckpt_io.load_training_state(resume_from, optimizer, scheduler, model, cfg.fsdp, rank, world)
         if ema is not None:
             ema.load(ckpt_io.load_ema(resume_from))
         log0(f"resumed from {resume_from} at step {state['step']}")
@@ -152,12 +160,21 @@ def run(cfg: TrainConfig) -> Path:
         # ---- once in a while: log, save
         if step % cfg.log_every == 0 or step == cfg.steps:
             samples = cfg.batch_size * cfg.grad_accum * accelerator.num_processes
-            values = {**sums, "grad_norm": float(grad_norm), "lr": lr, "samples_per_s": samples / dt}
+            # Each process saw its own shard of the batch: log the mean over processes (a collective).
+            local = torch.tensor(list(sums.values()), dtype=torch.float64, device=accelerator.device)
+            means = accelerator.reduce(local, "mean")
+            values = dict(zip(sums, means.tolist(), strict=True))
+            values |= {"grad_norm": float(grad_norm), "lr": lr, "samples_per_s": samples / dt}
             metrics.log(step, values)
-            progress.set_postfix(flow=f"{sums['flow_loss']:.4f}", align=f"{sums['align_loss']:.4f}")
+            progress.set_postfix(flow=f"{values['flow_loss']:.4f}", align=f"{values['align_loss']:.4f}")
         progress.update(1)
         if (cfg.save_every and step % cfg.save_every == 0) or step == cfg.steps:
             model_state, optim_state = ckpt_io.gather_state(model, optimizer, cfg.fsdp)
+            if main:
+                ckpt_io.begin_checkpoint(run_dir, step)
+            accelerator.wait_for_everyone()
+            ckpt_io.save_rank_rng(ckpt_io.tmp_dir(run_dir, step), accelerator.process_index)
+            accelerator.wait_for_everyone()
             if main:
                 epoch, offset = divmod(consumed, per_epoch)
                 path = ckpt_io.save_checkpoint(
@@ -173,6 +190,7 @@ def run(cfg: TrainConfig) -> Path:
                         "micro_batches": consumed,
                         "epoch": epoch,
                         "batch_in_epoch": offset,
+                        "world_size": accelerator.num_processes,
                     },
                     train_config=cfg.to_dict(),
                     ema=ema.state if ema else None,
@@ -190,6 +208,10 @@ def run(cfg: TrainConfig) -> Path:
         plot_loss_curve(run_dir)
     accelerator.end_training()
     return run_dir
+
+
+class SetupError(ValueError):
+    """The requested training setup cannot run here (the message says why)."""
 
 
 def resolve_run_dir(run_dir: Path, cfg: TrainConfig) -> Path | None:

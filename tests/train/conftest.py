@@ -104,7 +104,7 @@ def tiny_cfg():
 
 @pytest.fixture(scope="session")
 def aligned_run(tmp_path_factory, sample_store, tiny_cfg) -> Path:
-    """50 steps of the tiny preset on the sample store (read-only for tests)."""
+    """50 steps of the tiny preset as it is (batch 4) on the sample store (read-only for tests)."""
     from train.loop import run
 
-    return run(tiny_cfg(sample_store, tmp_path_factory.mktemp("runs") / "aligned", steps=50))
+    return run(tiny_cfg(sample_store, tmp_path_factory.mktemp("runs") / "aligned", steps=50, batch_size=4))

@@ -113,3 +113,48 @@ def test_bad_input_exits_2_with_a_clear_message(tmp_path, sample_store):
     res = runner.invoke(app, ["export", str(tmp_path), "--out", str(tmp_path / "e")])
     assert res.exit_code == 2 and "no pi0_align checkpoint here" in res.output
     assert "Traceback" not in res.output
+
+
+@pytest.mark.slow
+def test_ddp_under_torchrun_resumes_exactly(sample_store, tmp_path):
+    """Two CPU processes (gloo): 2 steps + resume to 3 == 3 straight, each rank keeping its own noise."""
+
+    def torchrun(out, steps, *extra):
+        cmd = [
+            sys.executable,
+            "-m",
+            "torch.distributed.run",
+            "--nproc-per-node",
+            "2",
+            "-m",
+            "sam3d_cli",
+            "train",
+            "--cache",
+            str(sample_store),
+            "--out",
+            str(out),
+            "--steps",
+            str(steps),
+            "--batch-size",
+            "2",
+            *extra,
+        ]
+        env = os.environ | {"OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1"}
+        proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        return [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+
+    straight = torchrun(tmp_path / "a", 3)
+    torchrun(tmp_path / "b", 2)
+    resumed = torchrun(tmp_path / "b", 3, "--resume")
+    for a, b in zip(straight, resumed, strict=True):
+        assert (a["flow_loss"], a["align_loss"], a["grad_norm"]) == (
+            b["flow_loss"],
+            b["align_loss"],
+            b["grad_norm"],
+        )
+    assert (
+        tmp_path / "b" / "checkpoints" / "last" / "training_state" / "rng_state_rank1.safetensors"
+    ).is_file()
+    resolved = json.loads((tmp_path / "b" / "train_config.json").read_text())
+    assert resolved["world_size"] == 2 and resolved["effective_batch_size"] == 4

@@ -89,3 +89,15 @@ def test_export_refuses_what_it_cannot_export(exported, aligned_run, tmp_path):
         export(ExportConfig(checkpoint=str(aligned_run), out=str(tmp_path / "ema"), ema=True))
     with pytest.raises(ExportError, match="no pi0_align checkpoint here"):
         export(ExportConfig(checkpoint=str(tmp_path), out=str(tmp_path / "x")))
+
+
+def test_training_starts_from_a_plain_pi0_checkpoint(exported, sample_store, tiny_cfg, tmp_path):
+    """`--init` with a plain pi0 (as lerobot/pi0_base is): every base weight is the checkpoint's."""
+    from train.loop import run
+
+    out = run(tiny_cfg(sample_store, tmp_path / "init", steps=1, init=str(exported), lr=1e-12, lr_end=1e-13))
+    base = load_file(str(exported / "model.safetensors"))
+    after = load_file(str(out / "checkpoints" / "last" / "pretrained_model" / "model.safetensors"))
+    assert {k for k in after if k not in base} == {k for k in after if k.startswith("align_projector.")}
+    for k, v in base.items():  # one step at lr 1e-12 moves nothing measurably
+        torch.testing.assert_close(after[k], v, rtol=0, atol=1e-9, msg=k)

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from train.checkpoint import RunDirError
-from train.loop import openpi_schedule
+from train.loop import SetupError, openpi_schedule
 from train.metrics import read_metrics
 
 
@@ -19,7 +19,9 @@ def test_align_loss_falls_and_every_output_is_written(aligned_run):
     for r in rows:
         assert {"flow_loss", "align_loss", "loss", "grad_norm", "lr", "samples_per_s"} <= r.keys()
         assert all(math.isfinite(v) for v in r.values())
-    align = [r["align_loss"] for r in rows]
+    # Logged per batch, the alignment loss is noisy (a batch with no object token logs 0): compare
+    # the means of the first and last ten batches that had targets.
+    align = [r["align_loss"] for r in rows if r["align_loss"] > 0]
     first, last = sum(align[:10]) / 10, sum(align[-10:]) / 10
     assert last < 0.7 * first, f"align loss did not fall: first 10 steps {first:.3f}, last 10 {last:.3f}"
     # The loss is composed as documented: L = L_action + alpha * L_align (alpha 0.25).
@@ -49,9 +51,42 @@ def test_align_loss_falls_and_every_output_is_written(aligned_run):
     ):
         assert (ckpt / "training_state" / f).is_file(), f
     data = json.loads((ckpt / "training_state" / "data_state.json").read_text())
-    # 120 frames / batch 2 = 60 batches per epoch: 50 steps end inside epoch 0.
-    assert data == {"step": 50, "micro_batches": 50, "epoch": 0, "batch_in_epoch": 50}
+    # 120 frames / batch 4 = 30 batches per epoch: 50 steps end in epoch 1, 20 batches in.
+    assert data == {"step": 50, "micro_batches": 50, "epoch": 1, "batch_in_epoch": 20, "world_size": 1}
     assert not list((aligned_run / "checkpoints").glob("*.tmp"))
+
+
+def test_trained_policy_has_a_lower_align_loss_than_an_untrained_one(aligned_run, sample_store):
+    """Noise-free: the same eval batches and the same flow noise through the untrained and the trained policy."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from schemas.store import StoreReader
+    from train.data import TargetJoin, dataset_root
+    from train.policy.modeling_pi0_align import PI0AlignPolicy
+    from train.policy.processor_pi0_align import make_pi0_align_pre_post_processors
+
+    trained = PI0AlignPolicy.from_pretrained(
+        aligned_run / "checkpoints" / "last" / "pretrained_model"
+    ).train()
+    torch.manual_seed(42)
+    untrained = PI0AlignPolicy(trained.config).train()
+    store = StoreReader(sample_store)
+    ds = LeRobotDataset(
+        "eval",
+        root=dataset_root(store.root, store.manifest),
+        video_backend="pyav",
+        delta_timestamps={"action": [i / 10 for i in trained.config.action_delta_indices]},
+    )
+    pre, _ = make_pi0_align_pre_post_processors(trained.config, ds.meta.stats)
+    join = TargetJoin(store)
+    losses = {"trained": 0.0, "untrained": 0.0}
+    with torch.no_grad():
+        for start in (0, 37, 64, 101):  # four batches of 4 frames across the episodes
+            batch = pre(join([ds[i] for i in range(start, start + 4)]))
+            for name, policy in (("trained", trained), ("untrained", untrained)):
+                torch.manual_seed(0)
+                losses[name] += float(policy.compute_losses(batch)[1])
+    assert losses["trained"] < 0.5 * losses["untrained"], losses
 
 
 def test_learning_rate_follows_openpis_schedule(aligned_run, tiny_cfg):
@@ -114,6 +149,10 @@ def test_run_folder_rules(resume_runs, sample_store, tiny_cfg, tmp_path):
         run(tiny_cfg(sample_store, straight, steps=6, resume=True))
     with pytest.raises(RunDirError, match="no checkpoint to resume"):
         run(tiny_cfg(sample_store, tmp_path / "empty", steps=2, resume=True))
+    # FSDP where it cannot run (one process, no CUDA): refused, not a silent fall-back to plain training.
+    with pytest.raises(SetupError, match="--fsdp needs CUDA processes"):
+        run(tiny_cfg(sample_store, tmp_path / "fsdp", steps=1, fsdp=True))
+    assert not (tmp_path / "fsdp").exists()
 
 
 def test_bf16_gradient_checkpointing_and_ema(tmp_path, sample_store, tiny_cfg):

@@ -232,3 +232,29 @@ def test_aligned_checkpoint_round_trip(make_align_config, tmp_path):
     assert loaded.config.tiny == policy.config.tiny and loaded.config.align_layer == policy.config.align_layer
     for (k, a), b in zip(policy.state_dict().items(), loaded.state_dict().values(), strict=True):
         assert torch.equal(a, b), k
+
+
+def test_pi0_libero_preset_builds_the_real_size_policy(sample_store, tmp_path):
+    """The real recipe's policy, built on the meta device (no memory): Gemma-2B with the hook on layer 12's
+    output, the 2048 -> 2048 -> 1024 projector, the empty third camera slot; the 64-d sample store is refused."""
+    from schemas.store import StoreReader
+    from train.data import StoreMismatchError, check_store, open_dataset_meta
+    from train.loop import build_policy_config
+    from train.presets import preset
+
+    store = StoreReader(sample_store)
+    meta = open_dataset_meta(store)
+    cfg = build_policy_config(preset("pi0_libero"), store.manifest, meta, tmp_path)
+    cfg.device = "meta"
+    with torch.device("meta"):
+        policy = PI0AlignPolicy(cfg)
+    lm = policy.language_model
+    assert len(lm.layers) == 18 and lm.config.hidden_size == 2048 and cfg.align_layer == 12
+    assert policy._hook.id in lm.layers[12].input_layernorm._forward_pre_hooks
+    assert [tuple(policy.align_projector[i].weight.shape) for i in (1, 3)] == [(2048, 2048), (1024, 2048)]
+    n = sum(p.numel() for p in policy.parameters())
+    assert 4.0e9 < n < 4.1e9  # lerobot's pi0 (with its two unused LM heads) + the 6.3 M projector
+    assert cfg.camera_keys == [FRONT, WRIST] and "observation.images.empty_camera_0" in cfg.image_features
+    assert (cfg.chunk_size, cfg.max_action_dim, cfg.tokenizer_max_length) == (50, 32, 48)
+    with pytest.raises(StoreMismatchError, match="teacher dimension: store D_T 64"):
+        check_store(store.manifest, cfg, meta, store)
