@@ -30,7 +30,7 @@ from train.data import (
 )
 from train.metrics import Metrics, plot_loss_curve
 from train.policy.configuration_pi0_align import PI0AlignConfig
-from train.policy.modeling_pi0_align import PROJECTOR_PREFIX, PI0AlignPolicy, load_weights
+from train.policy.modeling_pi0_align import BASE_INIT_MAY_MISS, PI0AlignPolicy, load_weights
 from train.presets import TINY_TOKENIZER, TrainConfig
 from train.tiny import make_tiny_tokenizer
 
@@ -77,8 +77,9 @@ def run(cfg: TrainConfig) -> Path:
     if resume_from is not None:
         load_weights(policy, resume_from / ckpt_io.PRETRAINED)
     elif cfg.init is not None:
-        # Every base weight must load; only the new projector may be missing from a pi0 checkpoint.
-        load_weights(policy, cfg.init, allow_missing=(PROJECTOR_PREFIX,), fix_keys=True)
+        # Every base weight pi0 uses must load; only the new projector (and pi0's unused LM heads) may be
+        # missing from a pi0 checkpoint.
+        load_weights(policy, cfg.init, allow_missing=BASE_INIT_MAY_MISS, fix_keys=True)
     preprocessor, postprocessor = make_pi0_align_pre_post_processors(policy_cfg, ds_meta.stats)
     set_seed(cfg.seed + accelerator.process_index)  # but each process its own noise and flow times
 
@@ -142,9 +143,10 @@ def run(cfg: TrainConfig) -> Path:
             batch = preprocessor(next(batches))
             last_micro = micro == cfg.grad_accum - 1
             # Gradients are all-reduced once per optimiser step, on the last micro-batch.
-            with nullcontext() if last_micro else accelerator.no_sync(model), autocast:
-                loss, info = model(batch)
-            accelerator.backward(loss / cfg.grad_accum)
+            with nullcontext() if last_micro else accelerator.no_sync(model):
+                with autocast:
+                    loss, info = model(batch)
+                accelerator.backward(loss / cfg.grad_accum)
             for k in sums:
                 sums[k] += info[k] / cfg.grad_accum
         grad_norm = accelerator.clip_grad_norm_(model.parameters(), cfg.clip_norm)

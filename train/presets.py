@@ -67,8 +67,10 @@ class TrainConfig:
     policy: PolicySpec = field(default_factory=PolicySpec)
 
     def __post_init__(self):
-        if self.steps < 1 or self.batch_size < 1 or self.grad_accum < 1:
-            raise ValueError("steps, batch_size and grad_accum must be >= 1")
+        if min(self.steps, self.batch_size, self.grad_accum, self.log_every) < 1:
+            raise ValueError("steps, batch_size, grad_accum and log_every must be >= 1")
+        if self.save_every < 0 or self.num_workers < 0:
+            raise ValueError("save_every and num_workers must be >= 0")
         if self.ema_decay is not None and not 0.0 < self.ema_decay < 1.0:
             raise ValueError(f"ema_decay must be in (0, 1), got {self.ema_decay}")
 

@@ -192,6 +192,43 @@ def test_init_from_pretrained_pi0_loads_every_base_weight_only_projector_new(
     }
 
 
+def test_base_checkpoints_with_tied_embeddings_load_but_never_without_the_embedding(
+    plain_tiny_checkpoint, make_align_config, tmp_path
+):
+    from safetensors.torch import load_file, save_file
+
+    from train.policy.modeling_pi0_align import BASE_INIT_MAY_MISS
+
+    path, base = plain_tiny_checkpoint
+    state = load_file(str(path / "model.safetensors"))
+    embed = "model.paligemma_with_expert.paligemma.model.language_model.embed_tokens.weight"
+    head = "model.paligemma_with_expert.paligemma.lm_head.weight"
+    expert_head = "model.paligemma_with_expert.gemma_expert.lm_head.weight"
+
+    def variant(name, drop):
+        (tmp_path / name).mkdir()
+        save_file(
+            {k: v for k, v in state.items() if k not in drop}, str(tmp_path / name / "model.safetensors")
+        )
+        return tmp_path / name
+
+    # Only the embedding kept (pi0 never reads the heads): loads.
+    policy = PI0AlignPolicy(make_align_config())
+    load_weights(
+        policy, variant("no_heads", {head, expert_head}), allow_missing=BASE_INIT_MAY_MISS, fix_keys=True
+    )
+    assert torch.equal(policy.state_dict()[embed], state[embed])
+    # Only the head kept (tied on save): lerobot's key fix copies it into the embedding.
+    policy = PI0AlignPolicy(make_align_config())
+    load_weights(policy, variant("no_embed", {embed}), allow_missing=BASE_INIT_MAY_MISS, fix_keys=True)
+    assert torch.equal(policy.state_dict()[embed], state[head])
+    # Neither: the language embedding would stay random, so it is refused.
+    with pytest.raises(WeightsMismatchError, match="embed_tokens"):
+        load_weights(
+            policy, variant("neither", {embed, head}), allow_missing=BASE_INIT_MAY_MISS, fix_keys=True
+        )
+
+
 def test_mismatching_or_missing_checkpoints_are_refused(plain_tiny_checkpoint, make_align_config, tmp_path):
     from safetensors.torch import load_file, save_file
 

@@ -31,6 +31,15 @@ from train.tiny import tiny_pi0
 ALIGN_MASK = "observation.align.mask"
 ALIGN_TOKENS = "observation.align.tokens"
 PROJECTOR_PREFIX = "align_projector."
+# transformers builds two language-model heads that pi0 never reads (neither training nor sampling); a base
+# checkpoint saved with the embedding tied to its head may hold only one of the pair (lerobot's key fixes copy
+# the head into `embed_tokens`, which *is* used and must load).
+UNUSED_PI0_HEADS = (
+    "model.paligemma_with_expert.paligemma.lm_head.",
+    "model.paligemma_with_expert.gemma_expert.lm_head.",
+)
+# What initialising pi0_align from a base pi0 may leave at its random init: the new projector, the dead heads.
+BASE_INIT_MAY_MISS = (PROJECTOR_PREFIX, *UNUSED_PI0_HEADS)
 
 
 class WeightsMismatchError(ValueError):
