@@ -434,18 +434,7 @@ def _read_frames(
         for ordinal, (_, _, raw) in enumerate(log.raw([topic], *window)):
             if ordinal < wanted[pos]:
                 continue
-            try:
-                img = decode_image_message(log.decode(topic, raw), topic=topic)
-            except IngestError as err:
-                raise err.located(file=log.name, episode=episode, index=ordinal) from None
-            if img.shape != shapes[camera]:
-                raise IngestError(
-                    f"frame size changes within the episode: {img.shape} after {shapes[camera]}",
-                    file=log.name,
-                    topic=topic,
-                    episode=episode,
-                    index=ordinal,
-                )
+            img = _decode_frame(log, topic, raw, shapes[camera], episode, ordinal)
             first = True
             while pos < n and wanted[pos] == ordinal:
                 yield img if first else img.copy()
@@ -459,6 +448,24 @@ def _read_frames(
         topic=topic,
         episode=episode,
     )
+
+
+def _decode_frame(log, topic: str, raw, shape: tuple[int, ...], episode: int, ordinal: int) -> np.ndarray:
+    """Decode one camera message, located (file, topic, episode, message index) on failure; the frame size
+    must stay the one the episode was read with."""
+    try:
+        img = decode_image_message(log.decode(topic, raw), topic=topic)
+    except IngestError as err:
+        raise err.located(file=log.name, episode=episode, index=ordinal) from None
+    if img.shape != shape:
+        raise IngestError(
+            f"frame size changes within the episode: {img.shape} after {shape}",
+            file=log.name,
+            topic=topic,
+            episode=episode,
+            index=ordinal,
+        )
+    return img
 
 
 def _read_frame_sets(
@@ -489,18 +496,7 @@ def _read_frame_sets(
             pos = filled[key]
             if pos == n or wanted[key][pos] != ordinal:
                 continue
-            try:
-                img = decode_image_message(log.decode(topic, raw), topic=topic)
-            except IngestError as err:
-                raise err.located(file=log.name, episode=episode, index=ordinal) from None
-            if img.shape != shapes[key]:
-                raise IngestError(
-                    f"frame size changes within the episode: {img.shape} after {shapes[key]}",
-                    file=log.name,
-                    topic=topic,
-                    episode=episode,
-                    index=ordinal,
-                )
+            img = _decode_frame(log, topic, raw, shapes[key], episode, ordinal)
             first = True
             while pos < n and wanted[key][pos] == ordinal:
                 ready[key].append(img if first else img.copy())
