@@ -6,9 +6,10 @@
   224 px, 48 language tokens, a 50-step action chunk, projector 256 -> 256 -> 128 like 2048 -> 2048 -> 1024).
   Object masks cover 15 % of the image tokens (`--mask-fraction`). Steps alternate plain / aligned after
   warm-up, and the ratio is of the medians, so load from other processes hits both alike.
-- `cache_join_ratio`: the time to produce a batch (lerobot's video decode of every sample, collation) with
+- `cache_join_ratio`: the time to produce a batch (lerobot's video decode of every sample + collation) with
   the store's targets joined over the same batch without them, on a LeRobot v3 dataset written by lerobot
-  and a store with D_T = 1024 fp16 object tokens. The per-sample cost of the join itself is printed too.
+  and a store with D_T = 1024 fp16 object tokens. Both collate the same decoded samples (decoding is timed
+  once per batch: its run-to-run variance is far larger than the join), medians over batches.
 
 Details go to stderr; stdout holds exactly the two BENCH lines.
 """
@@ -117,24 +118,29 @@ def cache_join_ratio(batches: int, batch: int) -> float:
         store = StoreReader(Path(tmp) / "store")
         with_targets, without = TargetJoin(store), TargetJoin(None)
         rng = np.random.default_rng(0)
-        t_with, t_without, t_join = [], [], []
+        decode, plain, joined = [], [], []
         for b in range(batches + 2):
             idx = rng.choice(len(ds), batch, replace=False)
-            order = (with_targets, without) if b % 2 else (without, with_targets)
-            for collate in order:
+            t = time.perf_counter()
+            samples = [ds[int(i)] for i in idx]  # the same decoded samples feed both collates
+            t_decode = time.perf_counter() - t
+            t_plain = t_join = 0.0
+            for _ in range(3):  # collation is about a millisecond: the mean of 3 each, interleaved
                 t = time.perf_counter()
-                out = collate([ds[int(i)] for i in idx])
-                dt = time.perf_counter() - t
-                if b >= 2:
-                    (t_with if collate is with_targets else t_without).append(dt)
+                without(samples)
+                t_plain += (time.perf_counter() - t) / 3
+                t = time.perf_counter()
+                with_targets(samples)
+                t_join += (time.perf_counter() - t) / 3
             if b >= 2:
-                t = time.perf_counter()
-                with_targets.targets(out["index"].numpy())
-                t_join.append(time.perf_counter() - t)
-        mw, mo = statistics.median(t_with), statistics.median(t_without)
+                decode.append(t_decode)
+                plain.append(t_plain)
+                joined.append(t_join)
+        d, p, j = (statistics.median(x) for x in (decode, plain, joined))
+        mw, mo = d + j, d + p
         log(
-            f"batch of {batch} (median of {batches}): {mo * 1e3:.1f} ms without targets, {mw * 1e3:.1f} ms with; "
-            f"the join alone {statistics.median(t_join) / batch * 1e3:.3f} ms per sample "
+            f"batch of {batch} (median of {batches}): decode {d * 1e3:.1f} ms, collate {p * 1e3:.2f} ms, "
+            f"collate + join {j * 1e3:.2f} ms; the join {(j - p) / batch * 1e3:.3f} ms per sample "
             f"({int(store.lookup(idx)[0].sum()) / batch:.0f} object tokens x 1024 fp16 per sample)"
         )
         return mw / mo
