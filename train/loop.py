@@ -30,7 +30,12 @@ from train.data import (
 )
 from train.metrics import Metrics, plot_loss_curve
 from train.policy.configuration_pi0_align import PI0AlignConfig
-from train.policy.modeling_pi0_align import BASE_INIT_MAY_MISS, PI0AlignPolicy, load_weights
+from train.policy.modeling_pi0_align import (
+    BASE_INIT_MAY_MISS,
+    PI0AlignPolicy,
+    load_weights,
+    resolve_weights_file,
+)
 from train.presets import TINY_TOKENIZER, TrainConfig
 from train.tiny import make_tiny_tokenizer
 
@@ -72,6 +77,16 @@ def run(cfg: TrainConfig) -> Path:
     main = accelerator.is_main_process
     log0 = tqdm.write if main else (lambda *_: None)  # rank-0 logging, one place
     policy_cfg.device = accelerator.device.type
+    # What can fail for want of a file (the tokenizer, the base weights) fails before the model is built.
+    try:
+        preprocessor, postprocessor = make_pi0_align_pre_post_processors(policy_cfg, ds_meta.stats)
+    except OSError as e:
+        raise SetupError(
+            f"tokenizer {policy_cfg.tokenizer_name!r} cannot be loaded ({e}); download it first "
+            "(the PaliGemma tokenizer is gated on the hub) or use a local folder"
+        ) from e
+    if resume_from is None and cfg.init is not None:
+        resolve_weights_file(cfg.init)
     set_seed(cfg.seed)  # the same initialisation on every process
     policy = PI0AlignPolicy(policy_cfg)
     if resume_from is not None:
@@ -80,7 +95,6 @@ def run(cfg: TrainConfig) -> Path:
         # Every base weight pi0 uses must load; only the new projector (and pi0's unused LM heads) may be
         # missing from a pi0 checkpoint.
         load_weights(policy, cfg.init, allow_missing=BASE_INIT_MAY_MISS, fix_keys=True)
-    preprocessor, postprocessor = make_pi0_align_pre_post_processors(policy_cfg, ds_meta.stats)
     set_seed(cfg.seed + accelerator.process_index)  # but each process its own noise and flow times
 
     fps = ds_meta.fps

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -153,6 +154,14 @@ def test_run_folder_rules(resume_runs, sample_store, tiny_cfg, tmp_path):
     with pytest.raises(SetupError, match="--fsdp needs CUDA processes"):
         run(tiny_cfg(sample_store, tmp_path / "fsdp", steps=1, fsdp=True))
     assert not (tmp_path / "fsdp").exists()
+    # A tokenizer that can't be had offline (the gated PaliGemma one): a clear error before any model is built.
+    cfg = tiny_cfg(sample_store, tmp_path / "tok", steps=1)
+    cfg = dataclasses.replace(
+        cfg, policy=dataclasses.replace(cfg.policy, tokenizer_name="google/paligemma-3b-pt-224")
+    )
+    with pytest.raises(SetupError, match="tokenizer 'google/paligemma-3b-pt-224' cannot be loaded"):
+        run(cfg)
+    assert not (tmp_path / "tok" / "checkpoints").exists()
 
 
 def test_bf16_gradient_checkpointing_and_ema(tmp_path, sample_store, tiny_cfg):
