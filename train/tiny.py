@@ -13,7 +13,7 @@ head_dim in both towers, SigLIP's patch size 14.
 
     from train.tiny import TinyPi0Spec, tiny_pi0, make_tiny_tokenizer
     with tiny_pi0(TinyPi0Spec()):
-        policy = PI0Policy(config)            # a ~0.5 M-parameter pi0
+        policy = PI0Policy(config)            # a 0.65 M-parameter pi0 (2 cameras)
 """
 
 from __future__ import annotations
@@ -83,12 +83,15 @@ BENCH_SPEC = TinyPi0Spec(
     vision_heads=16,
 )
 
-_patch_lock = threading.Lock()
+# Re-entrant: PI0AlignPolicy patches itself, and a caller may already be inside `tiny_pi0` (same spec).
+_patch_lock = threading.RLock()
+_active: list[TinyPi0Spec] = []
 
 
 @contextmanager
 def tiny_pi0(spec: TinyPi0Spec) -> Iterator[None]:
-    """Within the block, lerobot's pi0 constructors build a model at `spec`'s sizes."""
+    """Within the block, lerobot's pi0 constructors build a model at `spec`'s sizes. Nesting is allowed with
+    the same spec (the inner block changes nothing) and refused with another."""
     from lerobot.policies.pi0 import modeling_pi0 as m
 
     def gemma_config(variant: str):
@@ -113,6 +116,11 @@ def tiny_pi0(spec: TinyPi0Spec) -> Iterator[None]:
         raise ValueError(f"Unknown variant: {variant}")
 
     with _patch_lock:
+        if _active:
+            if _active[-1] != spec:
+                raise ValueError(f"tiny_pi0({spec}) inside tiny_pi0({_active[-1]}): one size at a time")
+            yield
+            return
         saved = m.get_gemma_config, m.PaliGemmaForConditionalGenerationWithPiGemma, m.PiGemmaForCausalLM
         vlm_cls, expert_cls = saved[1], saved[2]
 
@@ -135,9 +143,11 @@ def tiny_pi0(spec: TinyPi0Spec) -> Iterator[None]:
             vlm,
             expert,
         )
+        _active.append(spec)
         try:
             yield
         finally:
+            _active.pop()
             m.get_gemma_config, m.PaliGemmaForConditionalGenerationWithPiGemma, m.PiGemmaForCausalLM = saved
 
 

@@ -295,3 +295,19 @@ def test_pi0_libero_preset_builds_the_real_size_policy(sample_store, tmp_path):
     assert (cfg.chunk_size, cfg.max_action_dim, cfg.tokenizer_max_length) == (50, 32, 48)
     with pytest.raises(StoreMismatchError, match="teacher dimension: store D_T 64"):
         check_store(store.manifest, cfg, meta, store)
+
+
+def test_tiny_pi0_patch_is_scoped_and_nests_only_with_the_same_spec(make_align_config):
+    from lerobot.policies.pi0 import modeling_pi0 as m
+
+    from train.tiny import TinyPi0Spec, tiny_pi0
+
+    original = m.get_gemma_config
+    spec = TinyPi0Spec()
+    with tiny_pi0(spec):
+        assert m.get_gemma_config("gemma_2b").width == spec.width
+        policy = PI0AlignPolicy(make_align_config(tiny=spec))  # patches itself again: same spec, fine
+        with pytest.raises(ValueError, match="one size at a time"), tiny_pi0(TinyPi0Spec(width=128)):
+            pass
+    assert m.get_gemma_config is original and m.get_gemma_config("gemma_2b").width == 2048
+    assert policy.language_model.config.hidden_size == spec.width
