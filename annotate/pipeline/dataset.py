@@ -11,8 +11,9 @@ from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from schemas import layout
 from schemas.manifest import SourceRef
@@ -39,6 +40,14 @@ class DatasetView:
     cameras: tuple[str, ...]
     episodes: dict[int, EpisodeInfo]
     shapes: dict[str, tuple[int, int, int]]  # camera -> (H, W, 3)
+    reader: Any = field(default=None, repr=False, compare=False)  # the open LeRobotSource (reused to read)
+
+    def episodes_of(self, todo: list[int]):
+        """The `todo` episodes, in order, from the already open source (frames not decoded)."""
+        want = set(todo)
+        for ep in self.reader.episodes():
+            if ep.episode_index in want:
+                yield ep
 
 
 def fingerprint_lerobot(root: Path) -> str:
@@ -169,4 +178,4 @@ def open_view(
         fingerprint=fp,
         dataset_root=str(root) if repo_id else dataset_root,
     )
-    return DatasetView(root, repo_id, ref, float(meta.fps), tuple(meta.camera_keys), episodes, shapes)
+    return DatasetView(root, repo_id, ref, float(meta.fps), tuple(meta.camera_keys), episodes, shapes, src)

@@ -1,6 +1,6 @@
 """Executors: how the episodes of a run get to the steps. Thin by design; the steps never see them.
 
-- `run_local`: one process. A decode thread reads and decodes the next episode's frames while the models
+- `run_local`: one process, reading episodes from the source the run already opened. A decode thread reads and decodes the next episode's frames while the models
   work on the current one (decoding overlapped with the forwards), with at most `prefetch` episodes
   decoded ahead, so memory stays one or two episodes' working set whatever the dataset's length.
 - `run_ray`: Ray Data. The episode indices become a dataset; `map_batches` sends them through an actor
@@ -30,13 +30,6 @@ OnStart = Callable[[int], None]
 OnResult = Callable[[EpisodeResult], None]
 
 
-def open_episodes(root: Path, episodes: list[int]) -> Iterator[Any]:
-    """The listed episodes of a LeRobot v3 root, in order, lazily (frames not decoded)."""
-    from annotate.sources.lerobot import LeRobotSource
-
-    yield from LeRobotSource(root, episodes=episodes).episodes()
-
-
 @dataclass
 class _Decoded:
     episode: Any
@@ -49,7 +42,7 @@ _DONE = object()
 
 def run_local(
     annotator: EpisodeAnnotator,
-    root: Path,
+    episodes: Callable[[list[int]], Iterator[Any]],
     todo: list[int],
     on_start: OnStart,
     on_result: OnResult,
@@ -71,7 +64,7 @@ def run_local(
 
     def decode() -> None:
         try:
-            for ep in open_episodes(root, todo):
+            for ep in episodes(todo):
                 t0 = time.perf_counter()
                 frames = decode_frames(ep, annotator.cameras)
                 if not put(_Decoded(ep, frames, time.perf_counter() - t0)):
@@ -132,16 +125,37 @@ class RayEpisodeActor:
     def __call__(self, batch: dict) -> dict:
         import numpy as np
 
-        out = []
+        out, errors = [], []
         for e in batch["episode_index"]:
-            ep = self._episode(int(e))
-            t0 = time.perf_counter()
-            frames = decode_frames(ep, self.annotator.cameras)
-            decode_s = time.perf_counter() - t0
-            result = self.annotator.annotate(ep, frames, int(ep.info["dataset_from_index"]))
-            result.seconds["decode"] = decode_s
-            out.append(pickle.dumps(result))
-        return {"episode_index": np.asarray(batch["episode_index"]), "result": np.asarray(out, dtype=object)}
+            try:
+                ep = self._episode(int(e))
+                t0 = time.perf_counter()
+                frames = decode_frames(ep, self.annotator.cameras)
+                decode_s = time.perf_counter() - t0
+                result = self.annotator.annotate(ep, frames, int(ep.info["dataset_from_index"]))
+                result.seconds["decode"] = decode_s
+                out.append(pickle.dumps(result))
+                errors.append(b"")
+            except Exception as err:  # noqa: BLE001 - handed to the driver, which raises it as itself
+                out.append(b"")
+                errors.append(_pickle_error(err))
+        return {
+            "episode_index": np.asarray(batch["episode_index"]),
+            "result": np.asarray(out, dtype=object),
+            "error": np.asarray(errors, dtype=object),
+        }
+
+
+def _pickle_error(err: Exception) -> bytes:
+    """The exception itself when it survives a round trip, else its message in an AnnotateError."""
+    from annotate.pipeline.annotator import AnnotateError
+
+    try:
+        blob = pickle.dumps(err)
+        pickle.loads(blob)
+        return blob
+    except Exception:  # noqa: BLE001 - an exception class that does not pickle: keep its message
+        return pickle.dumps(AnnotateError(f"{type(err).__name__}: {err}"))
 
 
 def run_ray(
@@ -176,6 +190,10 @@ def run_ray(
         num_gpus=gpus_per_worker or None,
     )
     for row in ds.iter_rows():
+        if row["error"]:
+            # An actor's exception (a corrupt frame, a failing step), raised here as itself so the CLI
+            # reports it like the local executor's: one message naming the episode, the right exit code.
+            raise pickle.loads(row["error"])
         result: EpisodeResult = pickle.loads(row["result"])
         on_start(result.episode_index)
         on_result(result)

@@ -160,7 +160,7 @@ def run(cfg: AnnotateConfig, echo=print) -> dict[str, Any]:
 
     from annotate.pipeline.build import build_steps, model_paths
 
-    if cfg.overwrite and (out / layout.MANIFEST).exists():
+    if cfg.overwrite and out.is_dir() and {p.name for p in out.iterdir()} & STORE_FILES:
         echo(f"--overwrite: removing the store in {out} (the step cache is kept)")
         _clear_store(out)
     paths = model_paths(cfg)
@@ -212,7 +212,7 @@ def run(cfg: AnnotateConfig, echo=print) -> dict[str, Any]:
             annotator = EpisodeAnnotator(
                 steps, StepCache(cfg.step_cache_dir), view.source.fingerprint, cameras
             )
-            run_local(annotator, view.root, todo, on_start, on_result)
+            run_local(annotator, view.episodes_of, todo, on_start, on_result)
 
     return finish(cfg, out, selection, planned, totals, echo)
 

@@ -13,7 +13,7 @@ import pytest
 from pipeline_helpers import verify_code
 
 
-@pytest.fixture
+@pytest.fixture(scope="module")
 def local_ray():
     os.environ["RAY_USAGE_STATS_ENABLED"] = "0"
     ray = pytest.importorskip("ray")
@@ -54,3 +54,23 @@ def test_ray_actor_pool_matches_the_local_run(tmp_path, small_dataset, reference
         a, b = load_file(out / rel)["tokens"], load_file(reference_store / rel)["tokens"]
         assert a.shape == b.shape
         np.testing.assert_allclose(a.astype(np.float32), b.astype(np.float32), atol=2e-3)
+
+
+def test_an_actors_error_reaches_the_cli_as_itself(tmp_path, small_dataset, local_ray):
+    import shutil
+
+    from annotate.pipeline.config import AnnotateConfig
+    from annotate.pipeline.run import run
+    from annotate.sources.base import IngestError
+
+    ds = tmp_path / "ds"
+    shutil.copytree(small_dataset, ds)
+    video = next((ds / "videos").rglob("*.mp4"))
+    data = bytearray(video.read_bytes())
+    data[len(data) // 2 :] = bytes(len(data) - len(data) // 2)
+    video.write_bytes(bytes(data))
+    out = tmp_path / "store"
+    cfg = AnnotateConfig(dataset=str(ds), out=out, preset="tiny", executor="ray", progress=False)
+    with pytest.raises(IngestError, match="episode 1"):
+        run(cfg, echo=lambda *a: None)
+    assert verify_code(out) == 3  # episode 0 done, resumable
