@@ -207,10 +207,7 @@ def main(cfg) -> int:
         if code is None:
             raise
         typer.echo(f"error: {e}", err=True)
-        if code == EXIT_FAILED:
-            typer.echo(
-                f"the store in {cfg.out} is resumable: fix the cause and rerun the same command", err=True
-            )
+        _verify_after_error(cfg)
         sys.stderr.flush()
         return code
     if cfg.dry_run:
@@ -219,6 +216,24 @@ def main(cfg) -> int:
     if code == 0 or (code == 3 and cfg.shard.world > 1):  # other shards still at work
         return 0
     return EXIT_FAILED
+
+
+def _verify_after_error(cfg) -> None:
+    """`sam3d verify` runs at the end of every annotate, a failed one too, when it left a store."""
+    from pathlib import Path
+
+    if cfg.dry_run or not (Path(cfg.out) / "manifest.json").is_file():
+        return
+    from schemas.verify import verify_store
+
+    report = verify_store(cfg.out)
+    verdict = {0: "complete", 3: "incomplete (resumable)", 1: "CORRUPT"}[report.exit_code]
+    typer.echo(
+        f"sam3d verify {cfg.out}: {verdict} ({report.episodes_done}/{report.episodes_planned} episodes)",
+        err=True,
+    )
+    if report.exit_code == 3:
+        typer.echo("fix the cause and rerun the same command: it resumes from the journal", err=True)
 
 
 def classify(e: BaseException) -> int | None:

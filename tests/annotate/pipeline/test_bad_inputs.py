@@ -224,6 +224,7 @@ def test_corrupt_video_mid_run_names_file_episode_and_frame(tmp_path, small_data
     code, output = annotate(str(ds), "--out", str(out), "--preset", "tiny")
     failed(code, output, out, str(video), "episode 1", "observation.images.front")
     assert verify_code(out) == 3  # resumable: the episodes before the bad one are done
+    assert "incomplete (resumable) (1/3 episodes)" in output  # verify ran at the end of the failed run
 
 
 # 19
