@@ -197,7 +197,7 @@ def run(cfg: AnnotateConfig, echo=print) -> dict[str, Any]:
         totals.add(result, time.perf_counter() - t0)
         progress.update(totals)
 
-    with Progress(len(todo), enabled=cfg.progress) as progress:
+    with Progress(len(todo), enabled=cfg.progress, echo=echo) as progress:
         if ray_mode:
             from annotate.pipeline.executors import run_ray
 

@@ -133,11 +133,12 @@ def format_summary(s: dict[str, Any]) -> str:
 
 
 class Progress:
-    """A rich display: the episodes bar with elapsed time and ETA, and under it each stage's rate in
-    camera-frames per second of its own time (which stage is the bottleneck)."""
+    """A rich display on a terminal: the episodes bar with elapsed time and ETA, and under it each stage's
+    rate in camera-frames per second of its own time (which stage is the bottleneck). Elsewhere (a job's
+    log file) one plain line with the same figures every `log_every` seconds."""
 
-    def __init__(self, total: int, enabled: bool = True):
-        from rich.console import Group
+    def __init__(self, total: int, enabled: bool = True, log_every: float = 30.0, echo=print):
+        from rich.console import Console, Group
         from rich.live import Live
         from rich.progress import (
             BarColumn,
@@ -149,6 +150,7 @@ class Progress:
         from rich.progress import Progress as RichProgress
         from rich.text import Text
 
+        self.total, self.enabled, self.log_every, self.echo = total, enabled and total > 0, log_every, echo
         self.bar = RichProgress(
             TextColumn("episodes"),
             BarColumn(),
@@ -159,7 +161,11 @@ class Progress:
         )
         self.task = self.bar.add_task("episodes", total=total)
         self.rates = Text("stages: waiting for the first episode", style="dim")
-        self.live = Live(Group(self.bar, self.rates), refresh_per_second=4) if enabled and total else None
+        terminal = Console().is_terminal
+        self.live = (
+            Live(Group(self.bar, self.rates), refresh_per_second=4) if self.enabled and terminal else None
+        )
+        self._started = self._logged = time.perf_counter()
 
     def __enter__(self) -> Progress:
         if self.live is not None:
@@ -171,6 +177,16 @@ class Progress:
             self.live.__exit__(*exc)
 
     def update(self, totals: RunTotals) -> None:
-        rates = totals.rates()
-        self.rates.plain = "camera-frames/s  " + "  ".join(f"{k} {v:.1f}" for k, v in rates.items())
-        self.bar.update(self.task, completed=totals.episodes)
+        rates = "camera-frames/s  " + "  ".join(f"{k} {v:.1f}" for k, v in totals.rates().items())
+        if self.live is not None:
+            self.rates.plain = rates
+            self.bar.update(self.task, completed=totals.episodes)
+        elif self.enabled and (
+            time.perf_counter() - self._logged >= self.log_every or totals.episodes == self.total
+        ):
+            self._logged = now = time.perf_counter()
+            done = totals.episodes
+            eta = (now - self._started) / done * (self.total - done) if done else float("nan")
+            self.echo(
+                f"episodes {done}/{self.total}  elapsed {now - self._started:.0f} s  eta {eta:.0f} s  {rates}"
+            )
