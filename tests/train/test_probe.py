@@ -149,7 +149,7 @@ def test_cli_errors_name_the_problem(tmp_path, probe_case):
     assert r.exit_code == 2 and "not a policy checkpoint" in r.output and not (tmp_path / "o").exists()
 
 
-@pytest.mark.slow
+# In the default tier on purpose (about 100 s): the paper's claim, in miniature, is the point of the probe.
 def test_aligned_policy_has_lower_probe_loss_than_the_same_policy_trained_without(tmp_path):
     """The paper's probe direction on a fixture store, tiny models: the tiny preset trained 30 steps (seed 42,
     batch 4) with the alignment loss (alpha 0.25) and without it (alpha 0), otherwise identical; the probe
