@@ -10,6 +10,7 @@ from __future__ import annotations
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -18,6 +19,7 @@ from annotate.pipeline.cache import StepCache
 from annotate.pipeline.steps import KINDS, EpisodeWork, Step, step_key
 from schemas import codec
 from schemas.records import EpisodeSubtasks
+from schemas.store import atomic_write
 
 
 class AnnotateError(RuntimeError):
@@ -35,6 +37,14 @@ class EpisodeResult:
     record: dict[str, Any]  # deterministic facts (calls it took, no-target counts, mask areas)
     seconds: dict[str, float] = field(default_factory=dict)  # this run's wall seconds per stage
     cache_hits: dict[str, bool] = field(default_factory=dict)
+    # step-cache entries to write, (path, bytes), before the episode's files (see `write_pending`)
+    cache_writes: list[tuple[Path, bytes]] = field(default_factory=list)
+
+    def write_pending(self) -> None:
+        """Write the step-cache entries. Called before the episode is journalled done, so a store whose
+        episode is done always has its cache entries (a resumed store matches an uninterrupted one)."""
+        for path, data in self.cache_writes:
+            atomic_write(path, data)
 
 
 def decode_frames(episode, cameras: Sequence[str]) -> dict[str, np.ndarray]:
@@ -68,6 +78,7 @@ class EpisodeAnnotator:
         calls = dict.fromkeys(KINDS, 0)
         seconds = dict.fromkeys(KINDS, 0.0)
         hits: dict[str, bool] = {}
+        pending: list[tuple[Path, bytes]] = []
         for step in self.steps:
             key = self._keys[step.name]
             ih = StepCache.input_hash(self.fingerprint, e, {n: digests[n] for n in step.needs})
@@ -93,14 +104,17 @@ class EpisodeAnnotator:
                 for k, v in out.seconds.items():
                     seconds[k] = seconds.get(k, 0.0) + v
                 if step.cached and self.cache is not None:
-                    digests[step.name] = self.cache.put(key, e, ih, step.dump(out.value), dict(out.calls))
+                    path, data, digests[step.name] = self.cache.prepare(
+                        key, e, ih, step.dump(out.value), dict(out.calls)
+                    )
+                    pending.append((path, data))
                 hits[step.name] = False
             for k, v in step_calls.items():
                 calls[k] = calls.get(k, 0) + int(v)
         t0 = time.perf_counter()
         result = self._assemble(work, calls)
         seconds["assemble"] = time.perf_counter() - t0
-        result.seconds, result.cache_hits = seconds, hits
+        result.seconds, result.cache_hits, result.cache_writes = seconds, hits, pending
         return result
 
     def _assemble(self, work: EpisodeWork, calls: dict[str, int]) -> EpisodeResult:

@@ -68,11 +68,19 @@ class StepCache:
             return None
         return CacheEntry(value, calls, digest(encode(value)))
 
+    def prepare(
+        self, step_key: str, episode_index: int, input_hash: str, value: Any, calls: dict[str, int]
+    ) -> tuple[Path, bytes, str]:
+        """(path, file bytes, digest of the value) of an entry, for the caller to write (`put`, or the
+        run's writer thread, before the episode's journal line)."""
+        blob = encode(value)
+        # == encode({"calls": calls, "value": value}) (keys sorted), without encoding the value twice
+        data = b'{"calls":' + encode(calls) + b',"value":' + blob + b"}\n"
+        return self.path(step_key, episode_index, input_hash), data, digest(blob)
+
     def put(
         self, step_key: str, episode_index: int, input_hash: str, value: Any, calls: dict[str, int]
     ) -> str:
-        blob = encode(value)
-        atomic_write(
-            self.path(step_key, episode_index, input_hash), encode({"calls": calls, "value": value}) + b"\n"
-        )
-        return digest(blob)
+        path, data, dig = self.prepare(step_key, episode_index, input_hash, value, calls)
+        atomic_write(path, data)
+        return dig

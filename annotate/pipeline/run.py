@@ -186,8 +186,9 @@ def run(cfg: AnnotateConfig, echo=print) -> dict[str, Any]:
         with journal.journal_lock(out):
             writer.begin_episode(e)
 
-    def on_result(result) -> None:
+    def write(result) -> None:
         t0 = time.perf_counter()
+        result.write_pending()
         atomic_write(
             record_path(out, result.episode_index),
             (json.dumps(result.record, sort_keys=True) + "\n").encode(),
@@ -197,13 +198,13 @@ def run(cfg: AnnotateConfig, echo=print) -> dict[str, Any]:
         totals.add(result, time.perf_counter() - t0)
         progress.update(totals)
 
-    with Progress(len(todo), enabled=cfg.progress, echo=echo) as progress:
+    with Progress(len(todo), enabled=cfg.progress, echo=echo) as progress, BackgroundWriter(write) as bg:
         if ray_mode:
             from annotate.pipeline.executors import run_ray
 
             del steps  # the actors hold the models
             blob = pickle.dumps((cfg, paths, view.root, view.source.fingerprint, cameras, grid))
-            run_ray(blob, todo, on_start, on_result, workers=cfg.workers, gpus_per_worker=cfg.gpus_per_worker)
+            run_ray(blob, todo, on_start, bg.submit, workers=cfg.workers, gpus_per_worker=cfg.gpus_per_worker)
         else:
             from annotate.pipeline.annotator import EpisodeAnnotator
             from annotate.pipeline.cache import StepCache
@@ -212,9 +213,49 @@ def run(cfg: AnnotateConfig, echo=print) -> dict[str, Any]:
             annotator = EpisodeAnnotator(
                 steps, StepCache(cfg.step_cache_dir), view.source.fingerprint, cameras
             )
-            run_local(annotator, view.episodes_of, todo, on_start, on_result)
+            run_local(annotator, view.episodes_of, todo, on_start, bg.submit)
 
     return finish(cfg, out, selection, planned, totals, echo)
+
+
+class BackgroundWriter:
+    """Writes finished episodes on one thread, in the order they were submitted, while the models work on
+    the next episode: serialising and fsyncing an episode's files costs no model time. At most `depth`
+    results wait (bounded memory); a write's error is raised in the submitting thread."""
+
+    def __init__(self, write, depth: int = 2):
+        import queue
+        import threading
+
+        self._write, self._q = write, queue.Queue(maxsize=depth)
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._loop, name="sam3d-write", daemon=True)
+
+    def __enter__(self) -> BackgroundWriter:
+        self._thread.start()
+        return self
+
+    def _loop(self) -> None:
+        while (item := self._q.get()) is not None:
+            if self._error is None:
+                try:
+                    self._write(item)
+                except BaseException as err:  # raised again in the submitting thread
+                    self._error = err
+
+    def _raise(self) -> None:
+        if self._error is not None:
+            raise self._error
+
+    def submit(self, result) -> None:
+        self._raise()
+        self._q.put(result)
+
+    def __exit__(self, *exc) -> None:
+        self._q.put(None)  # drain what was submitted, even when unwinding from an error
+        self._thread.join()
+        if exc[0] is None:
+            self._raise()
 
 
 def finish(

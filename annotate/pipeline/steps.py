@@ -1,7 +1,7 @@
 """The annotation steps as the pipeline composes them.
 
 Each stage's own step lives with its stage (`annotate.subtasks.step.SubtaskStep`,
-`annotate.grounding.step.GroundingStep`, `annotate.teacher.Teacher`); the classes here are the thin,
+`annotate.grounding.step.GroundingStep`, `annotate.teacher.TeacherStep`); the classes here are the thin,
 uniform face the executor sees: a frozen dataclass with `name`, `version`, the stage's step or model
 injected, and one method over an episode, `run(work) -> StepOutput`. A step that is cached also says how
 its output becomes JSON (`dump`/`load`) and which part of its config keys the cache (`cache_config`).
@@ -43,10 +43,9 @@ class EpisodeWork:
 @dataclass(frozen=True)
 class StepOutput:
     value: Any
-    calls: dict[str, int] = field(
-        default_factory=dict
-    )  # model kind -> invocations (a batch counts per frame)
-    seconds: dict[str, float] = field(default_factory=dict)  # model kind -> wall seconds
+    # model kind -> invocations (a batch counts once per frame in it), and -> wall seconds
+    calls: dict[str, int] = field(default_factory=dict)
+    seconds: dict[str, float] = field(default_factory=dict)
 
 
 @runtime_checkable
@@ -62,10 +61,11 @@ class Step(Protocol):
 
 
 def step_key(step: Step) -> str:
-    """The cache folder of a step: name, version and the hash of what its outputs depend on."""
-    cfg = step.cache_config() if hasattr(step, "cache_config") else step.record().config
+    """The cache folder of a step: name, version (this adapter's + the stage step's) and the hash of the
+    config and weights its outputs depend on."""
     rec = step.record()
-    return f"{step.name}-v{step.version}-{config_hash({'config': cfg, 'weights': rec.weight_hashes})}"
+    cfg = step.cache_config() if hasattr(step, "cache_config") else rec.config
+    return f"{step.name}-v{rec.version}-{config_hash({'config': cfg, 'weights': rec.weight_hashes})}"
 
 
 # ---------------------------------------------------------------------------------------------------
