@@ -134,10 +134,9 @@ def write_store(root: Path, masks, dim: int, dtype: str, tokens_of=None) -> Path
 
 
 def _pack_meta(path: Path) -> dict:
-    from safetensors import safe_open
+    from schemas.store import pack_metadata
 
-    with safe_open(str(path), framework="numpy") as f:
-        return f.metadata()
+    return pack_metadata(path)
 
 
 def bytes_ratio(root: Path) -> float:

@@ -30,6 +30,8 @@ from schemas.manifest import Manifest
 from schemas.records import FRAME_ROWS_SCHEMA, EpisodeSubtasks, JournalEntry
 from schemas.version import check_compatible
 
+PACK_METADATA_KEY = "sam3d"
+
 
 class StoreError(ValueError):
     """A store or an episode written to it breaks the contract; the message names the file and episode."""
@@ -90,6 +92,25 @@ def read_journal(root: str | Path) -> tuple[list[JournalEntry], bool]:
     return entries, truncated
 
 
+def pack_metadata(path: str | Path) -> dict[str, str]:
+    """The metadata a token pack was written with (episode_index, dim, and int8_loss_error for int8)."""
+    with safe_open(path, framework="numpy") as f:
+        return json.loads((f.metadata() or {}).get(PACK_METADATA_KEY, "{}"))
+
+
+def repair_journal(root: str | Path) -> bool:
+    """Drop a journal's cut-off last line (a run killed mid-append), so the next line is not glued to it.
+    Returns whether anything was dropped."""
+    path = Path(root) / layout.JOURNAL
+    if not path.exists():
+        return False
+    data = path.read_bytes()
+    if not data or data.endswith(b"\n"):
+        return False
+    atomic_write(path, data[: data.rfind(b"\n") + 1])
+    return True
+
+
 def done_episodes(entries: Iterable[JournalEntry]) -> dict[int, JournalEntry]:
     return {e.episode_index: e for e in entries if e.event == "done"}
 
@@ -105,6 +126,7 @@ class StoreWriter:
     def __init__(self, root: str | Path, manifest: Manifest):
         self.root = Path(root)
         self.manifest = manifest
+        repair_journal(self.root)
         self._done = set(done_episodes(read_journal(self.root)[0]))
 
     @classmethod
@@ -160,8 +182,11 @@ class StoreWriter:
         blobs = {
             files["subtasks"]: (subtasks.model_dump_json(indent=1) + "\n").encode(),
             files["frames"]: _parquet_bytes(table),
+            # One metadata key holding sorted JSON: safetensors writes its metadata map in hash order, which
+            # changes between processes, and a rerun must produce the same bytes.
             files["tokens"]: safetensors_save(
-                codec.pack_tokens(tokens, self.manifest.token_pack.dtype), metadata=metadata
+                codec.pack_tokens(tokens, self.manifest.token_pack.dtype),
+                metadata={PACK_METADATA_KEY: json.dumps(metadata, sort_keys=True)},
             ),
         }
         for rel, data in blobs.items():

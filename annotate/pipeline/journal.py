@@ -24,7 +24,7 @@ from pathlib import Path
 
 from schemas import layout
 from schemas.records import JournalEntry
-from schemas.store import atomic_write, done_episodes, read_journal
+from schemas.store import atomic_write, done_episodes, read_journal, repair_journal
 
 LOCK_FILE = "journal.lock"
 
@@ -48,11 +48,7 @@ def _write(root: Path, entries: list[JournalEntry]) -> None:
 
 def repair(root: str | Path) -> bool:
     """Drop a cut-off last line (call under `journal_lock`). Returns whether anything was dropped."""
-    root = Path(root)
-    entries, truncated = read_journal(root)
-    if truncated:
-        _write(root, entries)
-    return truncated
+    return repair_journal(root)
 
 
 def canonicalise(root: str | Path, planned: list[int]) -> bool:

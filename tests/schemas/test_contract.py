@@ -213,3 +213,25 @@ def test_every_command_explains_every_option():
                     assert param.help, f"sam3d {' '.join(path)}: option {param.opts} has no help text"
             out = runner.invoke(app, [*path, "--help"])
             assert out.exit_code == 0, (path, out.output)
+
+
+def test_writer_drops_a_cut_off_journal_line_and_packs_are_reproducible(tmp_path):
+    from schemas import layout
+    from schemas.store import pack_metadata
+    from schemas.verify import verify_store
+
+    m = _manifest()
+    rng = np.random.default_rng(3)
+    rows, toks = _rows(0, 3, m.cameras, rng)
+    StoreWriter.create(tmp_path / "a", m).write_episode(_subtasks(0, 3), rows, toks)
+    with open(tmp_path / "a" / layout.JOURNAL, "a") as f:
+        f.write('{"event": "started", "epis')  # a kill in the middle of an append
+    writer = StoreWriter.create(tmp_path / "a", m)
+    rows1, toks1 = _rows(1, 3, m.cameras, rng)
+    writer.write_episode(_subtasks(1, 3), rows1, toks1)
+    assert verify_store(tmp_path / "a").exit_code == 0
+    # The same episode written again elsewhere gives the same bytes (metadata in one sorted key).
+    StoreWriter.create(tmp_path / "b", m).write_episode(_subtasks(0, 3), rows, toks)
+    rel = layout.episode_path("tokens", 0)
+    assert (tmp_path / "a" / rel).read_bytes() == (tmp_path / "b" / rel).read_bytes()
+    assert pack_metadata(tmp_path / "a" / rel) == {"dim": "8", "episode_index": "0"}

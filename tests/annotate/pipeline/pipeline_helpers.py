@@ -23,25 +23,9 @@ def verify_code(store: Path) -> int:
     return verify_store(store).exit_code
 
 
-def canonical_safetensors(data: bytes) -> bytes:
-    """A safetensors file with its JSON header re-serialised with sorted keys.
-
-    The store writer passes two metadata keys to `safetensors.numpy.save`, which serialises them from a
-    Rust HashMap: their order changes from process to process, so the same tensors make different bytes
-    (and different sha256s in the journal). This is the one exception the byte-identity checks allow;
-    with a writer that emits a canonical header it changes nothing."""
-    import struct
-
-    n = struct.unpack("<Q", data[:8])[0]
-    header = json.loads(data[8 : 8 + n])
-    blob = json.dumps(header, sort_keys=True, separators=(",", ":")).encode()
-    return blob + data[8 + n :]
-
-
 def store_files(root: Path, skip_cache: bool = False) -> dict[str, bytes]:
     """Every file of a store by relative path; the manifest without its creation time; the summary (run
-    timings) left out; token packs and their journal checksums under `canonical_safetensors`."""
-    import hashlib
+    timings) left out. Everything else, token packs and the journal included, byte for byte."""
 
     out = {}
     for p in sorted(Path(root).rglob("*")):
@@ -55,18 +39,7 @@ def store_files(root: Path, skip_cache: bool = False) -> dict[str, bytes]:
             m = json.loads(data)
             m.pop("created")
             data = json.dumps(m, sort_keys=True).encode()
-        if rel.endswith(".safetensors"):
-            data = canonical_safetensors(data)
         out[rel] = data
-    if "journal.jsonl" in out:
-        lines = []
-        for line in out["journal.jsonl"].decode().splitlines():
-            e = json.loads(line)
-            for f in e.get("files", {}):
-                if f.endswith(".safetensors"):
-                    e["files"][f] = hashlib.sha256(out[f]).hexdigest() if f in out else "missing"
-            lines.append(json.dumps(e, sort_keys=True))
-        out["journal.jsonl"] = "\n".join(lines).encode()
     return out
 
 

@@ -1,6 +1,5 @@
 """SIGKILL at 10 random moments: every resume completes, the store verifies, and it is byte-identical to an
-uninterrupted run (manifest creation time aside; token-pack headers compared canonically, see
-`pipeline_helpers.canonical_safetensors`).
+uninterrupted run (manifest creation time and the run summary's timings aside).
 
 Each run is a real separate process killed with SIGKILL. The processes are forked from a forkserver
 that has already imported torch, transformers and lerobot, so a run costs its own work and model

@@ -262,10 +262,10 @@ def test_writer_refuses_int8_that_moves_the_loss(tmp_path, tiny_teacher, scene, 
     _store(tmp_path / "fp16", scene, st["cams"], st, "float16")
     # The teacher's own targets pass, and the pack records the measured error.
     reader = _store(tmp_path / "ok", scene, st["cams"], scene_targets, "int8")
-    from safetensors import safe_open
+    from schemas.store import pack_metadata
 
-    with safe_open(str(reader.root / "tokens/chunk-000/episode_000000.safetensors"), "numpy") as f:
-        assert float(f.metadata()["int8_loss_error"]) <= 1e-3
+    meta = pack_metadata(reader.root / "tokens/chunk-000/episode_000000.safetensors")
+    assert float(meta["int8_loss_error"]) <= 1e-3
 
 
 @pytest.mark.gpu
