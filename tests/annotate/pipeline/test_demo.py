@@ -1,4 +1,5 @@
-"""`make demo` end to end (slow tier: it trains too): sample -> annotate -> inspect -> train."""
+"""`make demo` end to end: sample -> annotate -> inspect -> train (about a minute; default tier, since the
+demo is the first command a newcomer runs)."""
 
 from __future__ import annotations
 
@@ -7,10 +8,7 @@ import os
 import subprocess
 import sys
 
-import pytest
 
-
-@pytest.mark.slow
 def test_demo_runs_and_says_where_the_outputs_are(tmp_path):
     out = tmp_path / "demo"
     env = dict(os.environ, HF_HUB_OFFLINE="1")
