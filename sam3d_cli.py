@@ -17,15 +17,47 @@ from typer.core import TyperGroup
 COMMANDS: dict[str, tuple[str, str, str]] = {
     "schema": ("schemas.cli", "schema_app", "Export the store contract as JSON Schema."),
     "verify": ("schemas.cli", "verify_app", "Check a feature store against the contract (exit 0/3/1)."),
-    "annotate": ("annotate.cli", "app", "Annotate a dataset into a feature store (resumable; runs verify at the end)."),
-    "inspect": ("annotate.inspect", "app", "Render masks, boxes, token grids and subtasks of a store; HTML report."),
-    "train": ("train.cli", "train_app", "Train pi0 with the cached object-centric alignment loss (pi0_align)."),
-    "export": ("train.cli", "export_app", "Write a plain lerobot pi0 checkpoint from a pi0_align one (projector dropped)."),
-    "eval": ("train.eval.cli", "eval_app", "Evaluate a policy in LIBERO or CALVIN under the paper's protocols."),
-    "probe": ("train.eval.cli", "probe_app", "Frozen-representation probe of layer-m features vs the cached targets."),
+    "annotate": (
+        "annotate.cli",
+        "app",
+        "Annotate a dataset into a feature store (resumable; runs verify at the end).",
+    ),
+    "inspect": (
+        "annotate.inspect",
+        "app",
+        "Render masks, boxes, token grids and subtasks of a store; HTML report.",
+    ),
+    "train": (
+        "train.cli",
+        "train_app",
+        "Train pi0 with the cached object-centric alignment loss (pi0_align).",
+    ),
+    "export": (
+        "train.cli",
+        "export_app",
+        "Write a plain lerobot pi0 checkpoint from a pi0_align one (projector dropped).",
+    ),
+    "eval": (
+        "train.eval.cli",
+        "eval_app",
+        "Evaluate a policy in LIBERO or CALVIN under the paper's protocols.",
+    ),
+    "probe": (
+        "train.eval.cli",
+        "probe_app",
+        "Frozen-representation probe of layer-m features vs the cached targets.",
+    ),
     "subtasks": ("annotate.subtasks.cli", "subtasks_app", "Split an instruction into subtasks with targets."),
-    "ingest": ("annotate.sources.cli", "ingest_app", "Inspect bags/MCAP/LeRobot/CALVIN; convert bags and MCAP to LeRobot v3."),
-    "teacher": ("annotate.teacher.cli", "app", "SAM 3D teacher weights: convert ss_generator.ckpt, make a random one, inspect."),
+    "ingest": (
+        "annotate.sources.cli",
+        "ingest_app",
+        "Inspect bags/MCAP/LeRobot/CALVIN; convert bags and MCAP to LeRobot v3.",
+    ),
+    "teacher": (
+        "annotate.teacher.cli",
+        "app",
+        "SAM 3D teacher weights: convert ss_generator.ckpt, make a random one, inspect.",
+    ),
 }
 
 

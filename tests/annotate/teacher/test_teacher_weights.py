@@ -317,7 +317,9 @@ def test_public_dinov2_weights_work_through_the_same_interface(tmp_path):
             convert_checkpoint(tmp_path / "hub.pth", tmp_path / "t", source="dinov2", trust_pickle=True)
         )
         assert torch.equal(hub.encode(x), expect)
-        folder = load_teacher(convert_checkpoint(tmp_path / "model.safetensors", tmp_path / "t2", source="dinov2"))
+        folder = load_teacher(
+            convert_checkpoint(tmp_path / "model.safetensors", tmp_path / "t2", source="dinov2")
+        )
         assert torch.equal(folder.encode(x), expect) and folder.info.source["kind"] == "dinov2"
     with pytest.raises(TeacherError, match="no SAM 3D projection"):
         from annotate.teacher import TargetConfig
