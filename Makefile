@@ -22,7 +22,8 @@ help:  ## list the targets
 $(STAMP): pyproject.toml constraints.txt
 	@test -n "$(PYTHON312)" || { echo "error: no Python 3.12 found (PATH or pyenv). Install one, or pass PYTHON312=/path/to/python3.12" >&2; exit 1; }
 	@test -x $(PY) || { echo "creating $(VENV) with $(PYTHON312)"; "$(PYTHON312)" -m venv $(VENV); }
-	$(PY) -m pip install -q --upgrade pip setuptools wheel
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -c constraints.txt setuptools wheel
 	$(PY) -m pip install -q -c constraints.txt -e '.[dev,libero]'
 	@rm -f $(VENV)/.sam3d-installed-*; touch $@
 
