@@ -47,7 +47,7 @@ bench: install  ## run every benchmark in benchmarks/ (prints BENCH lines)
 	@set -e; for b in benchmarks/*.py; do echo "== $$b"; $(PY) $$b; done
 
 demo: install  ## annotate and train on the bundled sample with tiny models (a few minutes on a CPU)
-	$(PY) -m annotate.demo --out $(DEMO_DIR)
+	$(PY) -m sam3d.demo --out $(DEMO_DIR)
 
 reproduce-libero: install  ## the paper's LIBERO chain annotate -> train -> eval -> table (SMOKE=1: tiny, CPU, offline)
 	SMOKE=$(SMOKE) PY=$(PY) bash reproduce/libero.sh

@@ -1,4 +1,4 @@
-"""`sam3d annotate DATASET --out DIR`: stage one end to end (see `annotate.pipeline`).
+"""`sam3d annotate DATASET --out DIR`: stage one end to end (see `sam3d.annotate.pipeline`).
 
 Exit codes: 0 done (the store verifies complete; with --shard, this shard's episodes are done and the
 store is consistent); 2 bad input (options, dataset, mapping, models, an output folder that cannot take
@@ -144,8 +144,8 @@ def annotate_cmd(
 
     Resumable: rerun the same command after a kill and it continues from the journal. Writes
     DIR/annotate_summary.json and runs `sam3d verify DIR` at the end."""
-    from annotate.pipeline.config import AnnotateConfig
-    from annotate.pipeline.plan import EpisodeRange, Shard
+    from sam3d.annotate.pipeline.config import AnnotateConfig
+    from sam3d.annotate.pipeline.plan import EpisodeRange, Shard
 
     try:
         cfg = AnnotateConfig(
@@ -195,7 +195,7 @@ def main(cfg) -> int:
     """Run and map errors to exit codes, printing each as one clear line (no traceback for user errors)."""
     import sys
 
-    from annotate.pipeline.run import run
+    from sam3d.annotate.pipeline.run import run
 
     try:
         result = run(cfg, echo=typer.echo)
@@ -224,7 +224,7 @@ def _verify_after_error(cfg) -> None:
 
     if cfg.dry_run or not (Path(cfg.out) / "manifest.json").is_file():
         return
-    from schemas.verify import verify_store
+    from sam3d.schemas.verify import verify_store
 
     report = verify_store(cfg.out)
     verdict = {0: "complete", 3: "incomplete (resumable)", 1: "CORRUPT"}[report.exit_code]
@@ -238,18 +238,27 @@ def _verify_after_error(cfg) -> None:
 
 def classify(e: BaseException) -> int | None:
     """The exit code of a known error, None for a bug (shown with its traceback)."""
-    from annotate.pipeline.annotator import AnnotateError
-    from annotate.pipeline.config import ConfigError
-    from annotate.pipeline.plan import PlanError
-    from annotate.pipeline.run import OutputError
-    from annotate.sources.base import IngestError
-    from schemas.store import StoreError
-    from schemas.version import IncompatibleStoreError
+    from sam3d.annotate.ingest.base import IngestError
+    from sam3d.annotate.pipeline.annotator import AnnotateError
+    from sam3d.annotate.pipeline.config import ConfigError
+    from sam3d.annotate.pipeline.plan import PlanError
+    from sam3d.annotate.pipeline.run import OutputError
+    from sam3d.device import DeviceError
+    from sam3d.schemas.store import StoreError
+    from sam3d.schemas.version import IncompatibleStoreError
 
-    bad_input = (ConfigError, PlanError, OutputError, IngestError, StoreError, IncompatibleStoreError)
+    bad_input = (
+        ConfigError,
+        PlanError,
+        OutputError,
+        IngestError,
+        StoreError,
+        IncompatibleStoreError,
+        DeviceError,
+    )
     try:
-        from annotate.grounding.models import ModelLoadError
-        from annotate.teacher.weights import TeacherError
+        from sam3d.annotate.grounding.models import ModelLoadError
+        from sam3d.annotate.teacher.weights import TeacherError
 
         bad_input += (ModelLoadError, TeacherError)
     except ImportError:
@@ -261,7 +270,7 @@ def classify(e: BaseException) -> int | None:
     if isinstance(e, bad_input):
         return EXIT_BAD_INPUT
     try:
-        from annotate.subtasks.decompose import DecompositionError
+        from sam3d.annotate.subtasks.decompose import DecompositionError
 
         if isinstance(e, DecompositionError):
             return EXIT_FAILED

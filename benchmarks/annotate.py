@@ -24,7 +24,6 @@ from pathlib import Path
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("USE_HUB_KERNELS", "0")
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 class ForwardTimer:
@@ -62,7 +61,7 @@ class ForwardTimer:
 
 
 def _dataset(root: Path, episodes: int, frames: int, size: tuple[int, int]) -> Path:
-    from annotate.samples import make_episode, write_lerobot_dataset
+    from sam3d.demo.sample import make_episode, write_lerobot_dataset
 
     if not (root / "meta" / "info.json").is_file():
         cams = {"observation.images.front": size}
@@ -73,8 +72,8 @@ def _dataset(root: Path, episodes: int, frames: int, size: tuple[int, int]) -> P
 
 
 def overhead(tmp: Path, episodes: int, frames: int) -> float:
-    from annotate.pipeline.config import AnnotateConfig
-    from annotate.pipeline.run import run
+    from sam3d.annotate.pipeline.config import AnnotateConfig
+    from sam3d.annotate.pipeline.run import run
 
     ds = _dataset(tmp / "overhead_ds", episodes, frames, (96, 128))
     cfg = AnnotateConfig(dataset=str(ds), out=tmp / "overhead_store", preset="tiny", progress=False)
@@ -95,9 +94,9 @@ def overhead(tmp: Path, episodes: int, frames: int) -> float:
 
 
 def _child(dataset: str, out: str, stop: int | None) -> None:
-    from annotate.pipeline.config import AnnotateConfig
-    from annotate.pipeline.plan import EpisodeRange
-    from annotate.pipeline.run import run
+    from sam3d.annotate.pipeline.config import AnnotateConfig
+    from sam3d.annotate.pipeline.plan import EpisodeRange
+    from sam3d.annotate.pipeline.run import run
 
     cfg = AnnotateConfig(
         dataset=dataset, out=Path(out), preset="tiny", progress=False, episodes=EpisodeRange(0, stop)
@@ -143,9 +142,9 @@ def main() -> None:
         return
     tmp = args.work or Path(tempfile.mkdtemp(prefix="sam3d_bench_annotate_"))
     os.environ.setdefault("SAM3D_CACHE", str(tmp / "cache"))
-    from annotate.grounding.models import build_tiny
-    from annotate.pipeline.build import ensure_tiny_teacher
-    from annotate.pipeline.config import default_models_dir
+    from sam3d.annotate.grounding.models import build_tiny
+    from sam3d.annotate.pipeline.build import ensure_tiny_teacher
+    from sam3d.annotate.pipeline.config import default_models_dir
 
     build_tiny(default_models_dir())
     ensure_tiny_teacher(default_models_dir())

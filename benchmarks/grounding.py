@@ -21,7 +21,6 @@ from pathlib import Path
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("USE_HUB_KERNELS", "0")
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def _rate(fn, n_items: int, repeats: int = 3) -> float:
@@ -37,10 +36,10 @@ def _rate(fn, n_items: int, repeats: int = 3) -> float:
 def tiny(threads: int) -> None:
     import torch
 
-    from annotate.grounding.models import build_tiny, load_detector, load_segmenter
-    from annotate.grounding.step import GroundingConfig, GroundingEpisode, GroundingStep
-    from annotate.samples import make_episode
-    from schemas.records import EpisodeSubtasks, Subtask
+    from sam3d.annotate.grounding.models import build_tiny, load_detector, load_segmenter
+    from sam3d.annotate.grounding.step import GroundingConfig, GroundingEpisode, GroundingStep
+    from sam3d.demo.sample import make_episode
+    from sam3d.schemas.records import EpisodeSubtasks, Subtask
 
     torch.set_num_threads(threads)
     with tempfile.TemporaryDirectory() as tmp:

@@ -28,7 +28,7 @@ import time
 from pathlib import Path
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # tests/fixtures: the fixture writers
 
 CAMERAS = {"observation.images.front": (120, 160), "observation.images.wrist": (120, 160)}
 ENCODINGS = {"observation.images.front": "rgb8", "observation.images.wrist": "jpeg"}
@@ -72,8 +72,8 @@ def peak_rss_mb() -> float:
 
 
 def write_bag(path: Path, n_episodes: int) -> int:
-    from annotate.samples import make_episode
-    from annotate.samples_bags import write_ros2_bag
+    from fixtures.bags import write_ros2_bag
+    from sam3d.demo.sample import make_episode
 
     # Four distinct scenes, repeated: the bag's length, not its variety, is what is measured.
     scenes = [make_episode(seed=i, n_frames=FRAMES_PER_EPISODE, cameras=CAMERAS) for i in range(4)]
@@ -85,7 +85,7 @@ def write_bag(path: Path, n_episodes: int) -> int:
 
 
 def child_convert(bag: str, mapping: str, out: str) -> dict:
-    from annotate.sources.convert import ConvertConfig, run
+    from sam3d.annotate.ingest.convert import ConvertConfig, run
 
     t0 = time.perf_counter()
     report = run(ConvertConfig(src=bag, out=Path(out), mapping=Path(mapping)))
@@ -95,8 +95,8 @@ def child_convert(bag: str, mapping: str, out: str) -> dict:
 def child_imports() -> dict:
     import lerobot.datasets.lerobot_dataset  # noqa: F401
 
-    import annotate.sources.convert  # noqa: F401
-    import annotate.sources.ros  # noqa: F401
+    import sam3d.annotate.ingest.convert  # noqa: F401
+    import sam3d.annotate.ingest.ros  # noqa: F401
 
     return {"rss_mb": peak_rss_mb()}
 

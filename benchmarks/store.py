@@ -21,21 +21,19 @@ from __future__ import annotations
 
 import os
 import statistics
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
 
-from schemas import codec  # noqa: E402
-from schemas.grid import token_mask  # noqa: E402
-from schemas.manifest import Manifest, SourceRef, StudentGrid, TeacherSpec, TokenMaskRule, TokenPackSpec  # noqa: E402
-from schemas.records import EpisodeSubtasks, Subtask  # noqa: E402
-from schemas.store import StoreReader, StoreWriter  # noqa: E402
+from sam3d.schemas import codec  # noqa: E402
+from sam3d.schemas.grid import token_mask  # noqa: E402
+from sam3d.schemas.manifest import Manifest, SourceRef, StudentGrid, TeacherSpec, TokenMaskRule, TokenPackSpec  # noqa: E402
+from sam3d.schemas.records import EpisodeSubtasks, Subtask  # noqa: E402
+from sam3d.schemas.store import StoreReader, StoreWriter  # noqa: E402
 
 CAMERAS = {"observation.images.image": (256, 256), "observation.images.wrist_image": (256, 256)}
 N_EPISODES, N_FRAMES, DIM = 4, 40, 1024
@@ -134,7 +132,7 @@ def write_store(root: Path, masks, dim: int, dtype: str, tokens_of=None) -> Path
 
 
 def _pack_meta(path: Path) -> dict:
-    from schemas.store import pack_metadata
+    from sam3d.schemas.store import pack_metadata
 
     return pack_metadata(path)
 
@@ -151,7 +149,7 @@ def bytes_ratio(root: Path) -> float:
 def size_and_read(tmp: Path) -> bool:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from annotate.samples import make_episode, write_lerobot_dataset
+    from sam3d.demo.sample import make_episode, write_lerobot_dataset
 
     rng = np.random.default_rng(0)
     # 10 % coverage: 25.6 of 256 cells on average (26, 26, 26, 25, 25, ...).
@@ -234,10 +232,10 @@ def parity(tmp: Path) -> bool:
     import torch
     import torch.nn.functional as F
 
-    from annotate.samples import make_episode
-    from annotate.teacher import TargetConfig, load_teacher, write_random_teacher
-    from annotate.teacher.geometry import full_window
-    from train.losses import masked_normalized_mse
+    from sam3d.annotate.teacher import TargetConfig, load_teacher, write_random_teacher
+    from sam3d.annotate.teacher.geometry import full_window
+    from sam3d.demo.sample import make_episode
+    from sam3d.train.losses import masked_normalized_mse
 
     teacher = load_teacher(write_random_teacher(tmp / "teacher", "tiny", seed=0))
     ep = make_episode(seed=5, n_frames=6, cameras=CAMERAS)

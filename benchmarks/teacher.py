@@ -15,13 +15,11 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
@@ -38,10 +36,10 @@ def bench(name: str, value: float, op: str, target: float, note: str = "") -> bo
 
 
 def tiny(tmp: Path) -> bool:
-    from annotate.samples import make_episode
-    from annotate.teacher import TargetConfig, load_teacher, write_random_teacher
-    from schemas.grid import token_mask
-    from schemas.manifest import StudentGrid, TokenMaskRule
+    from sam3d.annotate.teacher import TargetConfig, load_teacher, write_random_teacher
+    from sam3d.demo.sample import make_episode
+    from sam3d.schemas.grid import token_mask
+    from sam3d.schemas.manifest import StudentGrid, TokenMaskRule
 
     teacher = load_teacher(write_random_teacher(tmp / "tiny", "tiny"))
     ep = make_episode(seed=0, n_frames=16, cameras={"observation.images.image": (256, 256)})
@@ -73,8 +71,8 @@ def tiny(tmp: Path) -> bool:
 
 
 def real() -> bool:
-    from annotate.teacher import PRESETS
-    from annotate.teacher.arch import ProjectionArch, TeacherModel
+    from sam3d.annotate.teacher import PRESETS
+    from sam3d.annotate.teacher.arch import ProjectionArch, TeacherModel
 
     t0 = time.perf_counter()
     model = TeacherModel(PRESETS["vit-l"], ProjectionArch()).eval()

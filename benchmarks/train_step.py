@@ -1,7 +1,7 @@
 """Training-step benchmarks of `sam3d train` (CPU here; no GPU was available for the real-size figures).
 
 - `align_step_ratio`: wall time of one aligned training step (forward, backward, AdamW) over that of plain
-  lerobot pi0 with the same weights and batch. The pi0 is tiny but in pi0's proportions (`train.tiny.
+  lerobot pi0 with the same weights and batch. The pi0 is tiny but in pi0's proportions (`sam3d.train.tiny.
   BENCH_SPEC`: every width 1/8 of pi0's, a third of its depth, MLP 8x/4x, 2 cameras x 256 image tokens at
   224 px, 48 language tokens, a 50-step action chunk, projector 256 -> 256 -> 128 like 2048 -> 2048 -> 1024).
   Object masks cover 15 % of the image tokens (`--mask-fraction`). Steps alternate plain / aligned after
@@ -25,7 +25,7 @@ import time
 from pathlib import Path
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # tests/fixtures: the fixture writers
 
 FRONT, WRIST = "observation.images.front", "observation.images.wrist"
 
@@ -39,9 +39,9 @@ def align_step_ratio(steps: int, warmup: int, batch: int, mask_fraction: float) 
     from lerobot.configs import FeatureType, PolicyFeature
     from lerobot.policies.pi0 import PI0Config, PI0Policy
 
-    from train.policy.configuration_pi0_align import PI0AlignConfig
-    from train.policy.modeling_pi0_align import ALIGN_MASK, ALIGN_TOKENS, PI0AlignPolicy
-    from train.tiny import BENCH_SPEC, tiny_pi0
+    from sam3d.train.policy.configuration_pi0_align import PI0AlignConfig
+    from sam3d.train.policy.modeling_pi0_align import ALIGN_MASK, ALIGN_TOKENS, PI0AlignPolicy
+    from sam3d.train.tiny import BENCH_SPEC, tiny_pi0
 
     spec = BENCH_SPEC
     cfg = PI0AlignConfig(
@@ -108,9 +108,10 @@ def align_step_ratio(steps: int, warmup: int, batch: int, mask_fraction: float) 
 def cache_join_ratio(batches: int, batch: int) -> float:
     import numpy as np
 
-    from annotate.samples import make_dataset, write_sample_store  # fixture writers only
-    from schemas.store import StoreReader
-    from train.data import TargetJoin
+    from fixtures.store import write_sample_store  # fixture writers only
+    from sam3d.demo.sample import make_dataset
+    from sam3d.schemas.store import StoreReader
+    from sam3d.train.data import TargetJoin
 
     with tempfile.TemporaryDirectory() as tmp:
         ds, episodes = make_dataset(Path(tmp) / "dataset", n_episodes=4, n_frames=40)

@@ -7,7 +7,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
-SAM3D=("$PY" -m sam3d_cli)
+SAM3D=("$PY" -m sam3d.cli)
 SMOKE=${SMOKE:-}
 step() { printf '\n== %s\n' "$*"; }
 
@@ -22,7 +22,7 @@ MSG
   rm -rf "$OUT"   # a smoke run always starts from scratch (minutes)
   mkdir -p "$OUT"
   step "1/5 dataset: scripted rollouts of libero_spatial tasks 0 and 1 in LIBERO's simulator (LeRobot v3)"
-  "$PY" -m train.eval.libero_rollouts "$OUT/dataset" --suite libero_spatial --tasks 0 1 --episodes 2 --steps 16
+  "$PY" -m sam3d.train.eval.libero_rollouts "$OUT/dataset" --suite libero_spatial --tasks 0 1 --episodes 2 --steps 16
   step "2/5 annotate (tiny preset: rules for subtasks, tiny Grounding DINO / SAM2 / SAM 3D teacher)"
   "${SAM3D[@]}" annotate "$OUT/dataset" --out "$OUT/store" --preset tiny
   step "3/5 train (tiny preset)"

@@ -7,8 +7,8 @@ from pathlib import Path
 
 import typer
 
-from schemas.manifest import Manifest
-from schemas.records import EpisodeSubtasks, FrameRow, JournalEntry, SubtaskSpec
+from sam3d.schemas.manifest import Manifest
+from sam3d.schemas.records import EpisodeSubtasks, FrameRow, JournalEntry, SubtaskSpec
 
 SCHEMAS = {
     "manifest": Manifest,
@@ -59,7 +59,7 @@ def verify(
     Exit code 0: complete; 3: incomplete but consistent (resume the annotate run); 1: corrupt."""
     from rich.progress import Progress
 
-    from schemas.verify import verify_store
+    from sam3d.schemas.verify import verify_store
 
     with Progress(transient=True, disable=quiet) as bar:
         task = bar.add_task("verifying episodes", total=None)

@@ -88,7 +88,7 @@ def _unit(x: np.ndarray) -> np.ndarray:
 
 
 def int8_loss_error(tokens: np.ndarray, seed: int = 0x5EED) -> float:
-    """Relative change of the alignment loss (`train.losses.masked_normalized_mse`, the mean over tokens of
+    """Relative change of the alignment loss (`sam3d.train.losses.masked_normalized_mse`, the mean over tokens of
     ||n(s) - n(t)||^2) when the `K D` targets are stored as int8 rather than exactly; the worse of two
     students: random features (N(0, 1), the parity criterion) and one near the targets (per-token loss
     `INT8_CHECK_NEAR_LOSS`). 0 for an empty pack."""

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from schemas.manifest import StudentGrid, TokenMaskRule
+from sam3d.schemas.manifest import StudentGrid, TokenMaskRule
 
 
 @dataclass(frozen=True)

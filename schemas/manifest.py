@@ -13,7 +13,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from schemas.version import FORMAT_VERSION, parse_version
+from sam3d.schemas.version import FORMAT_VERSION, parse_version
 
 
 class _Model(BaseModel):

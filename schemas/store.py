@@ -1,4 +1,4 @@
-"""Writing and reading a feature store (layout in `schemas.layout`).
+"""Writing and reading a feature store (layout in `sam3d.schemas.layout`).
 
 `StoreWriter` is what `annotate` writes through: every file goes to a temporary name in its own folder, is
 fsynced and renamed into place, and an episode counts only once its `done` line (with each file's sha256)
@@ -11,7 +11,6 @@ DataLoader workers can fork.
 
 from __future__ import annotations
 
-import hashlib
 import io
 import json
 import os
@@ -25,45 +24,17 @@ import pyarrow.parquet as pq
 from safetensors import safe_open
 from safetensors.numpy import save as safetensors_save
 
-from schemas import codec, layout
-from schemas.manifest import Manifest
-from schemas.records import FRAME_ROWS_SCHEMA, EpisodeSubtasks, JournalEntry
-from schemas.version import check_compatible
+from sam3d.schemas import codec, layout
+from sam3d.schemas.fileio import atomic_write, sha256_bytes
+from sam3d.schemas.manifest import Manifest
+from sam3d.schemas.records import FRAME_ROWS_SCHEMA, EpisodeSubtasks, JournalEntry
+from sam3d.schemas.version import check_compatible
 
 PACK_METADATA_KEY = "sam3d"
 
 
 class StoreError(ValueError):
     """A store or an episode written to it breaks the contract; the message names the file and episode."""
-
-
-def sha256_bytes(data: bytes) -> str:
-    return hashlib.sha256(data).hexdigest()
-
-
-def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(chunk):
-            h.update(block)
-    return h.hexdigest()
-
-
-def atomic_write(path: Path, data: bytes) -> None:
-    """Write `data` to `path` so a reader sees either the old file or the whole new one, even after a kill."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + layout.TMP_SUFFIX)
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    # The rename is durable only once the directory entry is.
-    dir_fd = os.open(path.parent, os.O_RDONLY)
-    try:
-        os.fsync(dir_fd)
-    finally:
-        os.close(dir_fd)
 
 
 def read_manifest(root: str | Path) -> Manifest:

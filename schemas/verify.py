@@ -17,11 +17,12 @@ import numpy as np
 import pyarrow.parquet as pq
 from safetensors import safe_open
 
-from schemas import codec, layout
-from schemas.manifest import Manifest
-from schemas.records import FRAME_ROWS_SCHEMA, EpisodeSubtasks, JournalEntry
-from schemas.store import StoreError, done_episodes, read_journal, read_manifest, sha256_file
-from schemas.version import IncompatibleStoreError
+from sam3d.schemas import codec, layout
+from sam3d.schemas.fileio import sha256_file
+from sam3d.schemas.manifest import Manifest
+from sam3d.schemas.records import FRAME_ROWS_SCHEMA, EpisodeSubtasks, JournalEntry
+from sam3d.schemas.store import StoreError, done_episodes, read_journal, read_manifest
+from sam3d.schemas.version import IncompatibleStoreError
 
 COMPLETE, CORRUPT, INCOMPLETE = 0, 1, 3
 

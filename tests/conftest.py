@@ -46,7 +46,7 @@ def shared_samples() -> Path:
 @pytest.fixture(scope="session")
 def synthetic_episodes():
     """Four scripted pick-and-place episodes (two cameras, one of them non-square) with ground truth."""
-    from annotate.samples import make_episode
+    from sam3d.demo.sample import make_episode
 
     return [make_episode(seed=i, n_frames=30) for i in range(4)]
 
@@ -55,7 +55,7 @@ def synthetic_episodes():
 def lerobot_dataset_root(tmp_path_factory, synthetic_episodes) -> Path:
     """A LeRobot v3 dataset of `synthetic_episodes`, written by lerobot's own writer (AV1 videos, 2 cameras,
     state, action, 4 tasks). Read-only for tests: copy it before changing anything."""
-    from annotate.samples import write_lerobot_dataset
+    from sam3d.demo.sample import write_lerobot_dataset
 
     root = tmp_path_factory.mktemp("lerobot") / "synthetic"
     write_lerobot_dataset(root, synthetic_episodes)
@@ -69,8 +69,8 @@ def lerobot_dataset_root(tmp_path_factory, synthetic_episodes) -> Path:
 
 @pytest.fixture(scope="session")
 def bag_episodes():
-    """Two synthetic episodes of 20 frames at 10 fps, three cameras (see `annotate.samples_bags`)."""
-    from annotate.samples_bags import make_episodes
+    """Two synthetic episodes of 20 frames at 10 fps, three cameras (see `fixtures.bags`)."""
+    from fixtures.bags import make_episodes
 
     return make_episodes(n_episodes=2, n_frames=20)
 
@@ -79,7 +79,7 @@ def bag_episodes():
 def ros2_sqlite_bag(tmp_path_factory, bag_episodes):
     """A ROS 2 bag folder in sqlite3 storage (`BagFixture`): Image rgb8/bgr8, CompressedImage JPEG,
     JointState, Float32MultiArray action, String instruction."""
-    from annotate.samples_bags import write_ros2_bag
+    from fixtures.bags import write_ros2_bag
 
     return write_ros2_bag(tmp_path_factory.mktemp("ros2_sqlite") / "bag", bag_episodes, storage="sqlite3")
 
@@ -87,7 +87,7 @@ def ros2_sqlite_bag(tmp_path_factory, bag_episodes):
 @pytest.fixture(scope="session")
 def ros2_mcap_bag(tmp_path_factory, bag_episodes):
     """The same ROS 2 bag in MCAP storage (`BagFixture`; the .mcap file is `path / "bag.mcap"`)."""
-    from annotate.samples_bags import write_ros2_bag
+    from fixtures.bags import write_ros2_bag
 
     return write_ros2_bag(tmp_path_factory.mktemp("ros2_mcap") / "bag", bag_episodes, storage="mcap")
 
@@ -95,7 +95,7 @@ def ros2_mcap_bag(tmp_path_factory, bag_episodes):
 @pytest.fixture(scope="session")
 def ros1_bag(tmp_path_factory, bag_episodes):
     """The same recording as a ROS 1 `.bag` (`BagFixture`)."""
-    from annotate.samples_bags import write_ros1_bag
+    from fixtures.bags import write_ros1_bag
 
     return write_ros1_bag(tmp_path_factory.mktemp("ros1") / "episodes.bag", bag_episodes)
 
@@ -104,7 +104,7 @@ def ros1_bag(tmp_path_factory, bag_episodes):
 def foxglove_mcap(tmp_path_factory, bag_episodes):
     """A plain MCAP (no ROS profile, `BagFixture`): protobuf foxglove.CompressedImage (JPEG) and RawImage
     (rgb8), a JSON foxglove.CompressedImage (PNG) and JSON-schema state/action/instruction channels."""
-    from annotate.samples_bags import write_foxglove_mcap
+    from fixtures.bags import write_foxglove_mcap
 
     return write_foxglove_mcap(tmp_path_factory.mktemp("mcap") / "episodes.mcap", bag_episodes)
 
@@ -112,7 +112,7 @@ def foxglove_mcap(tmp_path_factory, bag_episodes):
 @pytest.fixture(scope="session")
 def calvin_split(tmp_path_factory):
     """A CALVIN split folder in the raw layout: (root, synthetic episodes, language windows)."""
-    from annotate.samples_calvin import make_calvin_episodes, write_calvin_split
+    from fixtures.calvin import make_calvin_episodes, write_calvin_split
 
     episodes = make_calvin_episodes(n_episodes=2, n_frames=12)
     root = tmp_path_factory.mktemp("calvin") / "training"
@@ -123,7 +123,7 @@ def calvin_split(tmp_path_factory):
 def sample_store(tmp_path_factory, lerobot_dataset_root, synthetic_episodes) -> Path:
     """A complete feature store over `lerobot_dataset_root` (2 cameras, 224 px / 16x16 grid, D_T = 64, fp16
     tokens from ground-truth masks and a colour teacher; every 7th frame has no target). Read-only."""
-    from annotate.samples import write_sample_store
+    from fixtures.store import write_sample_store
 
     root = tmp_path_factory.mktemp("store") / "features"
     write_sample_store(root, lerobot_dataset_root, synthetic_episodes, dim=64)

@@ -7,7 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
-from annotate.samples_bags import ACTION_TOPIC, INSTRUCTION_TOPIC, STATE_TOPIC
+from fixtures.bags import ACTION_TOPIC, INSTRUCTION_TOPIC, STATE_TOPIC
 
 
 def _check_ros(fixture, paths):

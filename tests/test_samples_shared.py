@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from annotate.sources.messages import open_log
+from sam3d.annotate.ingest.messages import open_log
 
 # Every file under the samples folder must be covered by a test here (see test_every_sample_file_is_covered).
 COVERED = {

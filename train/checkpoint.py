@@ -22,6 +22,8 @@ from typing import Any
 
 import torch
 
+from sam3d.schemas.fileio import atomic_write_json, replace_dir
+
 CHECKPOINTS = "checkpoints"
 LAST = "last"
 PRETRAINED = "pretrained_model"
@@ -69,13 +71,7 @@ def last_checkpoint(run: Path) -> Path | None:
 
 
 def write_json(path: Path, obj: Any) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=2, default=str)
-        f.write("\n")
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    atomic_write_json(path, obj, default=str)
 
 
 def gather_state(model, optimizer, fsdp: bool) -> tuple[dict | None, dict | None]:
@@ -126,9 +122,7 @@ def save_checkpoint(
         save_file({k: v.detach().cpu().contiguous() for k, v in ema.items()}, str(tmp / STATE / EMA_FILE))
     write_json(tmp / STATE / DATA_STATE, data_state)
     write_json(tmp / TRAIN_CONFIG, train_config)
-    if final.exists():
-        shutil.rmtree(final)
-    os.replace(tmp, final)
+    replace_dir(tmp, final)
     link, new = run / CHECKPOINTS / LAST, run / CHECKPOINTS / f"{LAST}.tmp"
     if new.is_symlink() or new.exists():
         new.unlink()

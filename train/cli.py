@@ -24,13 +24,13 @@ def _fail(message: str) -> typer.Exit:
 
 
 def _user_errors() -> tuple[type[Exception], ...]:
-    from schemas.store import StoreError
-    from schemas.version import IncompatibleStoreError
-    from train.checkpoint import RunDirError
-    from train.data import StoreMismatchError
-    from train.export import ExportError
-    from train.loop import SetupError
-    from train.policy.modeling_pi0_align import WeightsMismatchError
+    from sam3d.schemas.store import StoreError
+    from sam3d.schemas.version import IncompatibleStoreError
+    from sam3d.train.checkpoint import RunDirError
+    from sam3d.train.data import StoreMismatchError
+    from sam3d.train.export import ExportError
+    from sam3d.train.loop import SetupError
+    from sam3d.train.policy.modeling_pi0_align import WeightsMismatchError
 
     return (
         StoreMismatchError,
@@ -110,8 +110,8 @@ def train(
     """Train pi0 with the cached object-centric alignment loss (the `pi0_align` lerobot policy)."""
     import dataclasses
 
-    from train.presets import PRESETS
-    from train.presets import preset as make_preset
+    from sam3d.train.presets import PRESETS
+    from sam3d.train.presets import preset as make_preset
 
     if preset not in PRESETS:
         raise _fail(f"unknown preset {preset!r}; choose from {', '.join(sorted(PRESETS))}")
@@ -144,7 +144,7 @@ def train(
     except ValueError as e:
         raise _fail(str(e)) from e
 
-    from train.loop import run
+    from sam3d.train.loop import run
 
     try:
         run_dir = run(cfg)
@@ -168,7 +168,7 @@ def export(
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace a non-empty --out."),
 ) -> None:
     """Write a plain lerobot pi0 checkpoint (projector dropped) that PI0Policy.from_pretrained loads."""
-    from train.export import ExportConfig, run
+    from sam3d.train.export import ExportConfig, run
 
     try:
         path = run(ExportConfig(checkpoint=str(checkpoint), out=str(out), ema=ema, overwrite=overwrite))

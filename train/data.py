@@ -26,11 +26,11 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset, Sampler
 
-from schemas.manifest import Manifest
-from schemas.store import StoreError, StoreReader
-from schemas.version import IncompatibleStoreError
-from train.policy.configuration_pi0_align import PI0AlignConfig
-from train.policy.modeling_pi0_align import ALIGN_MASK, ALIGN_TOKENS
+from sam3d.schemas.manifest import Manifest
+from sam3d.schemas.store import StoreError, StoreReader
+from sam3d.schemas.version import IncompatibleStoreError
+from sam3d.train.policy.configuration_pi0_align import PI0AlignConfig
+from sam3d.train.policy.modeling_pi0_align import ALIGN_MASK, ALIGN_TOKENS
 
 SIGLIP_PATCH = 14
 

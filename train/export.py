@@ -3,7 +3,7 @@
 The output loads with `PI0Policy.from_pretrained(DIR)` and runs on RGB + language (+ state) alone, like any
 pi0: `config.json` (type `pi0`, the same pi0 fields), `model.safetensors` (every pi0 weight, nothing else),
 the pre/post-processors (normalisation statistics, tokenizer step) and, for a tiny pi0, `tiny_pi0.json` with
-the sizes lerobot's config cannot express (load it with `load_plain_pi0`, or inside `train.tiny.tiny_pi0`).
+the sizes lerobot's config cannot express (load it with `load_plain_pi0`, or inside `sam3d.train.tiny.tiny_pi0`).
 Before anything is renamed into place the weights are checked, key by key and shape by shape, against a
 `PI0Policy` built from the exported config on the meta device (no memory, any size).
 """
@@ -11,14 +11,14 @@ Before anything is renamed into place the weights are checked, key by key and sh
 from __future__ import annotations
 
 import json
-import os
 import shutil
 from contextlib import nullcontext
 from dataclasses import dataclass, fields
 from pathlib import Path
 
-from train import checkpoint as ckpt_io
-from train.tiny import TINY_SIDECAR, tiny_pi0, tiny_spec_of
+from sam3d.schemas.fileio import replace_dir
+from sam3d.train import checkpoint as ckpt_io
+from sam3d.train.tiny import TINY_SIDECAR, tiny_pi0, tiny_spec_of
 
 PREPROCESSOR = "policy_preprocessor.json"
 TOKENIZER_DIR = "tokenizer"
@@ -57,8 +57,8 @@ def run(cfg: ExportConfig) -> Path:
     from lerobot.policies.pi0 import PI0Config
     from safetensors.torch import load_file, save_file
 
-    from train.policy.configuration_pi0_align import PI0AlignConfig
-    from train.policy.modeling_pi0_align import PROJECTOR_PREFIX
+    from sam3d.train.policy.configuration_pi0_align import PI0AlignConfig
+    from sam3d.train.policy.modeling_pi0_align import PROJECTOR_PREFIX
 
     pretrained, checkpoint = resolve_checkpoint(Path(cfg.checkpoint))
     out = Path(cfg.out)
@@ -102,9 +102,7 @@ def run(cfg: ExportConfig) -> Path:
         "tensors": len(state),
     }
     ckpt_io.write_json(tmp / "sam3d_export.json", provenance)
-    if out.exists():
-        shutil.rmtree(out)
-    os.replace(tmp, out)
+    replace_dir(tmp, out)
     return out
 
 
@@ -143,7 +141,7 @@ def load_plain_pi0(path: str | Path):
     from lerobot.configs import PreTrainedConfig
     from lerobot.policies.pi0 import PI0Policy
 
-    from train.policy.modeling_pi0_align import load_weights
+    from sam3d.train.policy.modeling_pi0_align import load_weights
 
     path = Path(path)
     config = PreTrainedConfig.from_pretrained(path)

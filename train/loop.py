@@ -16,8 +16,8 @@ from pathlib import Path
 
 import torch
 
-from train import checkpoint as ckpt_io
-from train.data import (
+from sam3d.train import checkpoint as ckpt_io
+from sam3d.train.data import (
     EpochSampler,
     SeededItems,
     TargetJoin,
@@ -28,16 +28,16 @@ from train.data import (
     open_store,
     policy_cameras,
 )
-from train.metrics import Metrics, plot_loss_curve
-from train.policy.configuration_pi0_align import PI0AlignConfig
-from train.policy.modeling_pi0_align import (
+from sam3d.train.metrics import Metrics, plot_loss_curve
+from sam3d.train.policy.configuration_pi0_align import PI0AlignConfig
+from sam3d.train.policy.modeling_pi0_align import (
     BASE_INIT_MAY_MISS,
     PI0AlignPolicy,
     load_weights,
     resolve_weights_file,
 )
-from train.presets import TINY_TOKENIZER, TrainConfig
-from train.tiny import make_tiny_tokenizer
+from sam3d.train.presets import TINY_TOKENIZER, TrainConfig
+from sam3d.train.tiny import make_tiny_tokenizer
 
 
 def run(cfg: TrainConfig) -> Path:
@@ -46,7 +46,7 @@ def run(cfg: TrainConfig) -> Path:
     from lerobot.utils.random_utils import set_seed
     from tqdm import tqdm
 
-    from train.policy.processor_pi0_align import make_pi0_align_pre_post_processors
+    from sam3d.train.policy.processor_pi0_align import make_pi0_align_pre_post_processors
 
     # ---- setup: the run folder, then store + dataset checked against the policy before anything heavy
     run_dir = Path(cfg.out)

@@ -12,7 +12,7 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
-from train.tiny import TinyPi0Spec
+from sam3d.train.tiny import TinyPi0Spec
 
 TINY_TOKENIZER = "tiny"  # build a tiny local tokenizer into the run folder
 

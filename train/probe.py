@@ -3,7 +3,7 @@
 The whole VLA is frozen. Its layer-m image tokens `S` (the residual stream after Gemma layer m, image-token
 positions only, `B (V*L) D_S`) are computed once for sampled frames of the store's episodes; only a 2-layer
 MLP `D_S -> hidden -> D_T` (GELU) is trained to predict the teacher targets `T` on the target object's tokens,
-with the alignment's own loss (`train.losses.masked_normalized_mse`, reduction "sum": per token 2 (1 - cos)).
+with the alignment's own loss (`sam3d.train.losses.masked_normalized_mse`, reduction "sum": per token 2 (1 - cos)).
 The features enter the probe as they are (`feature_norm="none"`, the default); "token" applies a parameter-free
 LayerNorm per token (the view the alignment projector's own LayerNorm takes), "channel" standardises each
 channel with train-split statistics. Channel standardisation blows up near-constant channels of a trained
@@ -27,7 +27,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from train.losses import masked_normalized_mse
+from sam3d.schemas.fileio import atomic_path
+from sam3d.train.losses import masked_normalized_mse
 
 
 class ProbeError(ValueError):
@@ -228,8 +229,9 @@ def run(cfg: ProbeConfig) -> dict[str, Any]:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from rich.progress import Progress
 
-    from train.data import StoreMismatchError, dataset_root, open_store
-    from train.eval.policy import load_policy, resolve_device
+    from sam3d.device import resolve_device
+    from sam3d.train.data import StoreMismatchError, dataset_root, open_store
+    from sam3d.train.eval.policy import load_policy
 
     if not cfg.policies:
         raise ProbeError("give at least one --policy")
@@ -321,11 +323,11 @@ def run(cfg: ProbeConfig) -> dict[str, Any]:
         },
         "policies": rows,
     }
-    from train.eval.results import atomic_write_text
+    from sam3d.schemas.fileio import atomic_write
 
     cfg.out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(cfg.out / "probe.json", json.dumps(results, indent=1) + "\n")
-    atomic_write_text(cfg.out / "probe.md", probe_table(results))
+    atomic_write(cfg.out / "probe.json", json.dumps(results, indent=1) + "\n")
+    atomic_write(cfg.out / "probe.md", probe_table(results))
     plot(results, cfg.out / "probe.png")
     return results
 
@@ -387,7 +389,6 @@ def plot(results: dict[str, Any], path: Path) -> None:
     ax2.set_ylabel("held-out loss")
     ax2.legend()
     fig.tight_layout()
-    tmp = path.with_name(f".{path.stem}.tmp.png")
-    fig.savefig(tmp, dpi=100)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=100, format="png")
     plt.close(fig)
-    tmp.replace(path)

@@ -11,7 +11,7 @@ plain-pi0 checkpoint carries `tiny_pi0.json` beside its `config.json` (see `load
 Constraints kept from lerobot: 8 attention heads (the joint attention reshapes to `8 * head_dim`), the same
 head_dim in both towers, SigLIP's patch size 14.
 
-    from train.tiny import TinyPi0Spec, tiny_pi0, make_tiny_tokenizer
+    from sam3d.train.tiny import TinyPi0Spec, tiny_pi0, make_tiny_tokenizer
     with tiny_pi0(TinyPi0Spec()):
         policy = PI0Policy(config)            # a 0.65 M-parameter pi0 (2 cameras)
 """

@@ -13,8 +13,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from annotate.grounding.instances import Detection
-from annotate.grounding.models import ModelLoadError, inference_context
+from sam3d.annotate.grounding.instances import Detection
+from sam3d.annotate.grounding.models import ModelLoadError, inference_context
 
 
 @dataclass
@@ -144,12 +144,12 @@ class YoloWorldDetector:
             raise ModelLoadError(
                 f"YOLO-World {path}: no such file; pass a local .pt (a bare name would be downloaded)"
             )
-        from annotate.grounding.models import _sha256_file
+        from sam3d.schemas.fileio import sha256_file
 
         return cls(
             model=YOLOWorld(str(p)),
             model_id=str(p),
-            weights_sha256=_sha256_file(p),
+            weights_sha256=sha256_file(p),
             device=device,
             batch_size=batch_size,
         )

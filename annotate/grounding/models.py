@@ -21,13 +21,14 @@ import contextlib
 import hashlib
 import json
 import os
-import shutil
 import string
-import tempfile
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+from sam3d.device import resolve_device, resolve_dtype
+from sam3d.schemas.fileio import atomic_dir, sha256_file
 
 # Deformable attention has a pure-PyTorch path; never let transformers fetch a kernel from the hub.
 os.environ.setdefault("USE_HUB_KERNELS", "0")
@@ -58,18 +59,10 @@ class ModelFolder:
 
     def weights_sha256(self) -> str:
         """sha256 over the weight files' bytes, in name order (one file: that file's sha256)."""
-        digests = [_sha256_file(p) for p in self.weight_files]
+        digests = [sha256_file(p) for p in self.weight_files]
         if len(digests) == 1:
             return digests[0]
         return hashlib.sha256("".join(digests).encode()).hexdigest()
-
-
-def _sha256_file(path: Path, chunk: int = 1 << 22) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(chunk):
-            h.update(block)
-    return h.hexdigest()
 
 
 def _looks_like_hub_id(text: str) -> bool:
@@ -150,32 +143,6 @@ def resolve_model_folder(
     return ModelFolder(model_id=text, folder=folder, weight_files=weights, model_type=model_type)
 
 
-def resolve_device(device: str | None = "auto") -> str:
-    import torch
-
-    if device in (None, "auto"):
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    if str(device).startswith("cuda") and not torch.cuda.is_available():
-        raise ModelLoadError(f"device {device!r} asked for, but torch sees no CUDA GPU")
-    return str(device)
-
-
-def resolve_dtype(dtype: str | None, device: str):
-    """'auto' -> bfloat16 on a GPU, float32 on CPU; else 'float32' | 'bfloat16' | 'float16' (or fp32/bf16/fp16)."""
-    import torch
-
-    if dtype in (None, "auto"):
-        return torch.bfloat16 if device.startswith("cuda") else torch.float32
-    table = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
-    aliases = {"fp32": "float32", "bf16": "bfloat16", "fp16": "float16"}
-    name = aliases.get(str(dtype), str(dtype))
-    if name not in table:
-        raise ModelLoadError(
-            f"dtype {dtype!r}: expected one of auto, {', '.join(table)} (or bf16, fp32, fp16)"
-        )
-    return table[name]
-
-
 def inference_context(device: str, dtype):
     """`torch.inference_mode()` plus autocast when running in half precision: some ops of these models
     (Grounding DINO's reference points, valid ratios) are computed in float32 whatever the weights, and
@@ -232,7 +199,7 @@ def load_detector(
     """A Grounding DINO checkpoint (hub id or folder) -> `GroundingDinoDetector`, loaded once, ready."""
     from transformers import GroundingDinoForObjectDetection, GroundingDinoProcessor
 
-    from annotate.grounding.detect import GroundingDinoDetector
+    from sam3d.annotate.grounding.detect import GroundingDinoDetector
 
     dev = resolve_device(device)  # before touching files: a bad device fails fast
     folder = resolve_model_folder(path_or_id, "detector", ("grounding-dino",), need_tokenizer=True)
@@ -262,7 +229,7 @@ def load_segmenter(
     video model (propagation), both from the same weights file."""
     from transformers import Sam2Model, Sam2Processor, Sam2VideoModel, Sam2VideoProcessor
 
-    from annotate.grounding.segment import Sam2Segmenter
+    from sam3d.annotate.grounding.segment import Sam2Segmenter
 
     dev = resolve_device(device)  # before touching files: a bad device fails fast
     folder = resolve_model_folder(path_or_id, "segmenter", ("sam2_video", "sam2"))
@@ -444,19 +411,11 @@ def _tiny_segmenter(seed: int):
 def _save_atomic(folder: Path, build) -> Path:
     """Build into a temporary sibling folder and rename it into place, so a killed build leaves nothing
     that looks like a checkpoint."""
-    folder.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=folder.name + ".", suffix=".tmp", dir=folder.parent))
-    try:
+    with atomic_dir(folder) as tmp:
         model, processor = build()
         with _quiet_transformers():
             model.save_pretrained(tmp)
             processor.save_pretrained(tmp)
-        if folder.exists():
-            shutil.rmtree(folder)
-        os.replace(tmp, folder)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
     return folder
 
 

@@ -15,9 +15,9 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from annotate.grounding.detect import CallStats
-from annotate.grounding.instances import Box
-from annotate.grounding.models import inference_context
+from sam3d.annotate.grounding.detect import CallStats
+from sam3d.annotate.grounding.instances import Box
+from sam3d.annotate.grounding.models import inference_context
 
 
 class FrameSource(Protocol):

@@ -3,7 +3,7 @@ SAM2 mask through the subtask's frames, and map each frame's mask to a token mas
 
 Per (subtask, camera), with n frames and K = `redetect_every`:
 1. The detector runs on the keyframes 0, K, 2K, ... of the subtask in one batch. The instance rule of
-   `annotate.grounding.instances` ranks each keyframe's hits.
+   `sam3d.annotate.grounding.instances` ranks each keyframe's hits.
 2. The first keyframe with a hit whose Sam2Model mask is usable (`min_mask_pixels` <= area <=
    `max_area_fraction` of the frame) seeds the track. No such keyframe: every frame of the subtask on
    this camera is recorded as having no target.
@@ -33,8 +33,8 @@ from typing import Any, ClassVar, Literal
 
 import numpy as np
 
-from annotate.grounding.detect import Detector
-from annotate.grounding.instances import (
+from sam3d.annotate.grounding.detect import Detector
+from sam3d.annotate.grounding.instances import (
     Box,
     Detection,
     best_match,
@@ -42,11 +42,11 @@ from annotate.grounding.instances import (
     normalize_phrase,
     rank_instances,
 )
-from annotate.grounding.segment import FrameSource, Sam2Segmenter, Sam2Track
-from annotate.grounding.token_mask import token_mask
-from schemas import codec
-from schemas.manifest import StepRecord, StudentGrid, TokenMaskRule, config_hash
-from schemas.records import EpisodeSubtasks
+from sam3d.annotate.grounding.segment import FrameSource, Sam2Segmenter, Sam2Track
+from sam3d.annotate.grounding.token_mask import token_mask
+from sam3d.schemas import codec
+from sam3d.schemas.manifest import StepRecord, StudentGrid, TokenMaskRule, config_hash
+from sam3d.schemas.records import EpisodeSubtasks
 
 
 @dataclass(frozen=True)
@@ -87,7 +87,7 @@ Source = Literal["detection", "track", "none"]
 
 @dataclass(frozen=True)
 class FrameResult:
-    """The grounding of one (frame, camera). `mask_rle` is `schemas.codec.rle_encode` of the `H W` mask
+    """The grounding of one (frame, camera). `mask_rle` is `sam3d.schemas.codec.rle_encode` of the `H W` mask
     (empty when there is no target); `token_mask` is `L` bool in raster order."""
 
     episode_index: int
@@ -156,7 +156,7 @@ class GroundingEpisode:
 
 
 class EpisodeCamera:
-    """A `FrameSource` over one camera of an ingest `annotate.sources.Episode` (anything with
+    """A `FrameSource` over one camera of an ingest `sam3d.annotate.ingest.Episode` (anything with
     `length` and `frames(camera, indices)`): slices decode on demand, ascending, in one decoder pass."""
 
     def __init__(self, episode: Any, camera: str):

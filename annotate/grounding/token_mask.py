@@ -5,26 +5,26 @@ lerobot's pi0 (`PI0Policy._preprocess_images`) feeds every camera through `resiz
 (S = 224), to `int(H / ratio) x int(W / ratio)` with bilinear interpolation, then padded with black
 **centred** (the odd pixel goes to the bottom / right). SigLIP cuts the 224 x 224 image into 14 x 14
 patches, the 16 x 16 grid in raster order. A non-square camera is letterboxed: cells over the padding show
-no image and are never object tokens. The arithmetic is the store contract's (`schemas.grid.Letterbox`).
+no image and are never object tokens. The arithmetic is the store contract's (`sam3d.schemas.grid.Letterbox`).
 
-The rule (`schemas.manifest.TokenMaskRule`, recorded in the manifest):
+The rule (`sam3d.schemas.manifest.TokenMaskRule`, recorded in the manifest):
 - a cell is an object token when the mask covers at least `tau` of the cell's area, and more than nothing
   (so `tau = 0` means "any overlap"). The area is integrated exactly from the full-resolution mask, each
-  pixel a rectangle on the letterboxed canvas (`schemas.grid.cell_coverage`);
+  pixel a rectangle on the letterboxed canvas (`sam3d.schemas.grid.cell_coverage`);
 - the comparison allows 1e-9 of slack: the overlap sums carry float noise (a 640x360 frame's half-image
   row sums to 0.49999999999999 in some cells and 0.50000000000002 in others), and a rule must not split
   one row of identically covered cells;
 - `dilation = d` grows the result by d cells (3x3 square, 8-connected, d times), never onto cells that hold
-  no image (`schemas.grid.valid_cells`).
+  no image (`sam3d.schemas.grid.valid_cells`).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from schemas import grid as grid_lib
-from schemas.grid import Letterbox
-from schemas.manifest import StudentGrid, TokenMaskRule
+from sam3d.schemas import grid as grid_lib
+from sam3d.schemas.grid import Letterbox
+from sam3d.schemas.manifest import StudentGrid, TokenMaskRule
 
 
 def letterbox(height: int, width: int, grid: StudentGrid = StudentGrid()) -> Letterbox:

@@ -15,11 +15,11 @@ from typing import Any
 
 import numpy as np
 
-from annotate.pipeline.cache import StepCache
-from annotate.pipeline.steps import KINDS, EpisodeWork, Step, step_key
-from schemas import codec
-from schemas.records import EpisodeSubtasks
-from schemas.store import atomic_write
+from sam3d.annotate.pipeline.cache import StepCache
+from sam3d.annotate.pipeline.steps import KINDS, EpisodeWork, Step, step_key
+from sam3d.schemas import codec
+from sam3d.schemas.fileio import atomic_write
+from sam3d.schemas.records import EpisodeSubtasks
 
 
 class AnnotateError(RuntimeError):

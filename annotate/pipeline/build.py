@@ -10,9 +10,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from annotate.pipeline.config import AnnotateConfig, ConfigError
-from annotate.pipeline.steps import Grounding, Step, Subtasks, Teacher
-from schemas.manifest import StudentGrid, TokenMaskRule
+from sam3d.annotate.pipeline.config import AnnotateConfig, ConfigError
+from sam3d.annotate.pipeline.steps import Grounding, Step, Subtasks, Teacher
+from sam3d.schemas.manifest import StudentGrid, TokenMaskRule
 
 TINY_TEACHER_DIR = "teacher-tiny-random"
 
@@ -26,10 +26,10 @@ class ModelPaths:
 
 def model_paths(cfg: AnnotateConfig) -> ModelPaths:
     """Where each model comes from (building the tiny preset's models if asked and not there yet)."""
-    from annotate.grounding.models import DEFAULT_DETECTOR, DEFAULT_SEGMENTER
+    from sam3d.annotate.grounding.models import DEFAULT_DETECTOR, DEFAULT_SEGMENTER
 
     if cfg.preset == "tiny":
-        from annotate.grounding.models import build_tiny
+        from sam3d.annotate.grounding.models import build_tiny
 
         tiny = None
         if cfg.detector is None or cfg.segmenter is None:
@@ -50,8 +50,8 @@ def model_paths(cfg: AnnotateConfig) -> ModelPaths:
 
 
 def ensure_tiny_teacher(root: Path) -> Path:
-    from annotate.teacher import write_random_teacher
-    from annotate.teacher.weights import TeacherError, load_teacher_model
+    from sam3d.annotate.teacher import write_random_teacher
+    from sam3d.annotate.teacher.weights import TeacherError, load_teacher_model
 
     folder = Path(root) / TINY_TEACHER_DIR
     try:
@@ -70,11 +70,12 @@ def build_steps(cfg: AnnotateConfig, paths: ModelPaths, grid: StudentGrid = Stud
     # Our progress display is the one to watch; transformers' per-model "Loading weights" bars are noise.
     from transformers.utils import logging as hf_logging
 
-    from annotate.grounding.models import load_detector, load_segmenter, resolve_device
-    from annotate.grounding.step import GroundingConfig, GroundingStep
-    from annotate.subtasks.cli import SubtasksConfig, UsageError, build_decomposer
-    from annotate.subtasks.temporal import AssignmentConfig
-    from annotate.teacher import TargetConfig, TeacherStep, load_teacher
+    from sam3d.annotate.grounding.models import load_detector, load_segmenter
+    from sam3d.annotate.grounding.step import GroundingConfig, GroundingStep
+    from sam3d.annotate.subtasks.cli import SubtasksConfig, UsageError, build_decomposer
+    from sam3d.annotate.subtasks.temporal import AssignmentConfig
+    from sam3d.annotate.teacher import TargetConfig, TeacherStep, load_teacher
+    from sam3d.device import resolve_device
 
     hf_logging.disable_progress_bar()
     scfg = SubtasksConfig(

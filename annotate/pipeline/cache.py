@@ -20,8 +20,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from schemas.layout import chunk_of
-from schemas.store import atomic_write
+from sam3d.schemas.fileio import atomic_write
+from sam3d.schemas.layout import chunk_of
 
 DEFAULT_DIR = "step_cache"
 

@@ -11,12 +11,12 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-from annotate.pipeline.plan import EpisodeRange, Shard
+from sam3d.annotate.pipeline.plan import EpisodeRange, Shard
+from sam3d.schemas.fileio import cache_root
 
 PRESETS = ("tiny", "default")
 
@@ -26,11 +26,8 @@ class ConfigError(ValueError):
 
 
 def default_models_dir() -> Path:
-    """Where the `tiny` preset's models are built (once): `$SAM3D_CACHE/models`, else ~/.cache/sam3d/models."""
-    base = os.environ.get("SAM3D_CACHE") or str(
-        Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "sam3d"
-    )
-    return Path(base) / "models"
+    """Where the `tiny` preset's models are built (once): `models/` under the cache root."""
+    return cache_root() / "models"
 
 
 @dataclass(frozen=True)

@@ -1,7 +1,7 @@
 """The dataset a run reads: always a LeRobot v3 dataset.
 
 A LeRobot v3 root (or a hub repo id lerobot resolves) is read in place. A bag, MCAP file, folder of them
-(with a mapping) or a CALVIN folder is first converted by ingest (`annotate.sources.convert.run`) into
+(with a mapping) or a CALVIN folder is first converted by ingest (`sam3d.annotate.ingest.convert.run`) into
 `DIR/dataset`, once: the conversion is atomic (built under a temporary name, renamed when complete), and
 a rerun reuses it when it was made from the same source and mapping. Annotating the converted dataset
 means the teacher sees exactly the pixels `train/` will decode.
@@ -15,8 +15,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from schemas import layout
-from schemas.manifest import SourceRef
+from sam3d.schemas import layout
+from sam3d.schemas.manifest import SourceRef
 
 CONVERSION_KEY = "sam3d_annotate_source.json"  # beside DIR/dataset: what it was converted from
 
@@ -90,7 +90,7 @@ def ensure_lerobot(
 ) -> tuple[Path | None, str | None, str, str]:
     """-> (LeRobot root or None for a hub id, repo id, SourceRef kind, dataset_root as the manifest records
     it). Converts bag / MCAP / CALVIN inputs into `out/dataset` (unless `convert` is False: dry runs)."""
-    from annotate.sources import detect_format
+    from sam3d.annotate.ingest import detect_format
 
     kind = detect_format(dataset)
     if kind == "lerobot":
@@ -101,14 +101,14 @@ def ensure_lerobot(
     src = Path(dataset).resolve()
     ref_kind = "calvin" if kind == "calvin" else _ros_kind(src)
     if mapping is not None and not Path(mapping).is_file():
-        from annotate.pipeline.config import ConfigError
+        from sam3d.annotate.pipeline.config import ConfigError
 
         raise ConfigError(
             f"--mapping {mapping}: no such file (write one with `sam3d ingest inspect {dataset} "
             "--mapping-out mapping.toml`)"
         )
     if kind == "ros" and mapping is None:
-        from annotate.sources import open_source
+        from sam3d.annotate.ingest import open_source
 
         open_source(src, None)  # raises ingest's message: how to propose a mapping
     target = out / layout.DATASET_DIR
@@ -129,10 +129,10 @@ def ensure_lerobot(
         return target, None, ref_kind, layout.DATASET_DIR
     if not convert:
         return None, None, ref_kind, layout.DATASET_DIR
-    from annotate.pipeline.journal import journal_lock
-    from annotate.sources.convert import ConvertConfig
-    from annotate.sources.convert import run as convert_run
-    from schemas.store import atomic_write
+    from sam3d.annotate.ingest.convert import ConvertConfig
+    from sam3d.annotate.ingest.convert import run as convert_run
+    from sam3d.annotate.pipeline.journal import journal_lock
+    from sam3d.schemas.fileio import atomic_write
 
     # Under the store's lock: shards of a job array starting together convert once; the others wait,
     # then find the conversion done.
@@ -148,8 +148,8 @@ def open_view(
     root: Path | None, repo_id: str | None, ref_kind: str, dataset_root: str, path: str
 ) -> DatasetView:
     """Read the LeRobot metadata of the dataset to annotate."""
-    from annotate.sources.base import IngestError
-    from annotate.sources.lerobot import LeRobotSource
+    from sam3d.annotate.ingest.base import IngestError
+    from sam3d.annotate.ingest.lerobot import LeRobotSource
 
     # LeRobotSource validates the folder (version, missing files, hub access) with ingest's messages.
     src = LeRobotSource(root, repo_id=repo_id, episodes=None)

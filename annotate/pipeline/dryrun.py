@@ -41,11 +41,11 @@ def estimate(
     token_bytes: float,
     dim: int,
 ) -> dict[str, Any]:
-    from annotate.subtasks.rules import RuleParseError, decompose_rules
+    from sam3d.annotate.subtasks.rules import RuleParseError, decompose_rules
 
     gpu = cfg.gpu.lower()
     if gpu not in GPU_FACTOR:
-        from annotate.pipeline.config import ConfigError
+        from sam3d.annotate.pipeline.config import ConfigError
 
         raise ConfigError(f"--gpu {cfg.gpu!r}: unknown GPU (one of {', '.join(sorted(GPU_FACTOR))})")
     n_cam = len(cameras)

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from annotate.pipeline.annotator import EpisodeAnnotator, EpisodeResult, decode_frames
+from sam3d.annotate.pipeline.annotator import EpisodeAnnotator, EpisodeResult, decode_frames
 
 OnStart = Callable[[int], None]
 OnResult = Callable[[EpisodeResult], None]
@@ -99,8 +99,8 @@ class RayEpisodeActor:
     """A Ray Data actor: models loaded once (constructor), then one episode per call."""
 
     def __init__(self, config_blob: bytes):
-        from annotate.pipeline.build import build_steps
-        from annotate.pipeline.cache import StepCache
+        from sam3d.annotate.pipeline.build import build_steps
+        from sam3d.annotate.pipeline.cache import StepCache
 
         cfg, paths, root, fingerprint, cameras, grid = pickle.loads(config_blob)
         self.root = Path(root)
@@ -112,7 +112,7 @@ class RayEpisodeActor:
 
     def _episode(self, e: int):
         # Episodes arrive in increasing order within an actor; walk the source forward, restart if not.
-        from annotate.sources.lerobot import LeRobotSource
+        from sam3d.annotate.ingest.lerobot import LeRobotSource
 
         if self._iter is None or e <= self._last:
             self._iter = LeRobotSource(self.root).episodes()
@@ -148,7 +148,7 @@ class RayEpisodeActor:
 
 def _pickle_error(err: Exception) -> bytes:
     """The exception itself when it survives a round trip, else its message in an AnnotateError."""
-    from annotate.pipeline.annotator import AnnotateError
+    from sam3d.annotate.pipeline.annotator import AnnotateError
 
     try:
         blob = pickle.dumps(err)

@@ -1,6 +1,6 @@
 """The store's journal with several writers and after kills.
 
-`schemas.store.StoreWriter` appends one line per event with a single `write` on an `O_APPEND` descriptor.
+`sam3d.schemas.store.StoreWriter` appends one line per event with a single `write` on an `O_APPEND` descriptor.
 Around it this module adds what a resumable, sharded run needs:
 
 - an exclusive `flock` on `DIR/journal.lock` held for every journal change, so `--shard` processes (and
@@ -22,9 +22,10 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-from schemas import layout
-from schemas.records import JournalEntry
-from schemas.store import atomic_write, done_episodes, read_journal, repair_journal
+from sam3d.schemas import layout
+from sam3d.schemas.fileio import atomic_write
+from sam3d.schemas.records import JournalEntry
+from sam3d.schemas.store import done_episodes, read_journal, repair_journal
 
 LOCK_FILE = "journal.lock"
 

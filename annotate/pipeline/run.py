@@ -19,13 +19,21 @@ import time
 from pathlib import Path
 from typing import Any
 
-from annotate.pipeline import journal
-from annotate.pipeline.config import AnnotateConfig, ConfigError
-from annotate.pipeline.dataset import CONVERSION_KEY, ensure_lerobot, open_view
-from annotate.pipeline.summary import SUMMARY, Progress, RunTotals, build_summary, format_summary, record_path
-from schemas import layout
-from schemas.manifest import Manifest, StudentGrid, TokenPackSpec
-from schemas.store import StoreError, StoreWriter, atomic_write, read_manifest
+from sam3d.annotate.pipeline import journal
+from sam3d.annotate.pipeline.config import AnnotateConfig, ConfigError
+from sam3d.annotate.pipeline.dataset import CONVERSION_KEY, ensure_lerobot, open_view
+from sam3d.annotate.pipeline.summary import (
+    SUMMARY,
+    Progress,
+    RunTotals,
+    build_summary,
+    format_summary,
+    record_path,
+)
+from sam3d.schemas import layout
+from sam3d.schemas.fileio import atomic_write
+from sam3d.schemas.manifest import Manifest, StudentGrid, TokenPackSpec
+from sam3d.schemas.store import StoreError, StoreWriter, read_manifest
 
 # What an annotate run may find in its output folder besides the store's own files.
 WORKING = {
@@ -75,7 +83,7 @@ def _clear_store(out: Path) -> None:
 def _manifest(cfg: AnnotateConfig, view, selection, cameras, steps, grid) -> Manifest:
     from importlib.metadata import version
 
-    from annotate.pipeline.build import token_rule
+    from sam3d.annotate.pipeline.build import token_rule
 
     teacher = steps[-1]
     return Manifest(
@@ -141,7 +149,7 @@ def run(cfg: AnnotateConfig, echo=print) -> dict[str, Any]:
     grid = StudentGrid()
 
     if cfg.dry_run:
-        from annotate.pipeline.dryrun import estimate, format_estimate
+        from sam3d.annotate.pipeline.dryrun import estimate, format_estimate
 
         coverage, meta_bytes = _measured_density(out)
         dim = 1024 if cfg.preset != "tiny" else 128
@@ -158,7 +166,7 @@ def run(cfg: AnnotateConfig, echo=print) -> dict[str, Any]:
         echo(format_estimate(est, cfg.preset))
         return est
 
-    from annotate.pipeline.build import build_steps, model_paths
+    from sam3d.annotate.pipeline.build import build_steps, model_paths
 
     if cfg.overwrite and out.is_dir() and {p.name for p in out.iterdir()} & STORE_FILES:
         echo(f"--overwrite: removing the store in {out} (the step cache is kept)")
@@ -200,15 +208,15 @@ def run(cfg: AnnotateConfig, echo=print) -> dict[str, Any]:
 
     with Progress(len(todo), enabled=cfg.progress, echo=echo) as progress, BackgroundWriter(write) as bg:
         if ray_mode:
-            from annotate.pipeline.executors import run_ray
+            from sam3d.annotate.pipeline.executors import run_ray
 
             del steps  # the actors hold the models
             blob = pickle.dumps((cfg, paths, view.root, view.source.fingerprint, cameras, grid))
             run_ray(blob, todo, on_start, bg.submit, workers=cfg.workers, gpus_per_worker=cfg.gpus_per_worker)
         else:
-            from annotate.pipeline.annotator import EpisodeAnnotator
-            from annotate.pipeline.cache import StepCache
-            from annotate.pipeline.executors import run_local
+            from sam3d.annotate.pipeline.annotator import EpisodeAnnotator
+            from sam3d.annotate.pipeline.cache import StepCache
+            from sam3d.annotate.pipeline.executors import run_local
 
             annotator = EpisodeAnnotator(
                 steps, StepCache(cfg.step_cache_dir), view.source.fingerprint, cameras
@@ -262,8 +270,8 @@ def finish(
     cfg: AnnotateConfig, out: Path, selection: list[int], planned: list[int], totals: RunTotals, echo
 ) -> dict:
     """Canonical journal (when complete), verify, summary."""
-    from schemas.store import done_episodes, read_journal
-    from schemas.verify import verify_store
+    from sam3d.schemas.store import done_episodes, read_journal
+    from sam3d.schemas.verify import verify_store
 
     with journal.journal_lock(out):
         complete = journal.canonicalise(out, planned)
@@ -294,7 +302,7 @@ def _measured_density(out: Path) -> tuple[float, float]:
     """(object-token coverage of the grid, metadata bytes per camera-frame) from an existing store's
     finished episodes, else the defaults (10 %: about what LIBERO's cameras give; 120 bytes)."""
     try:
-        from schemas.store import done_episodes, read_journal
+        from sam3d.schemas.store import done_episodes, read_journal
 
         done = done_episodes(read_journal(out)[0])
         manifest = read_manifest(out)
@@ -311,9 +319,9 @@ def _measured_density(out: Path) -> tuple[float, float]:
 def _dry_run_unconverted(cfg: AnnotateConfig, echo) -> dict:
     """--dry-run over a bag / MCAP / CALVIN input: count episodes and frames through ingest's reader
     (time sync, no image decode) instead of converting."""
-    from annotate.pipeline.dataset import DatasetView, EpisodeInfo
-    from annotate.pipeline.dryrun import estimate, format_estimate
-    from annotate.sources import open_source
+    from sam3d.annotate.ingest import open_source
+    from sam3d.annotate.pipeline.dataset import DatasetView, EpisodeInfo
+    from sam3d.annotate.pipeline.dryrun import estimate, format_estimate
 
     src = open_source(cfg.dataset, cfg.mapping)
     episodes, cams, fps, start = {}, (), 0.0, 0

@@ -1,7 +1,7 @@
 """The annotation steps as the pipeline composes them.
 
-Each stage's own step lives with its stage (`annotate.subtasks.step.SubtaskStep`,
-`annotate.grounding.step.GroundingStep`, `annotate.teacher.TeacherStep`); the classes here are the thin,
+Each stage's own step lives with its stage (`sam3d.annotate.subtasks.step.SubtaskStep`,
+`sam3d.annotate.grounding.step.GroundingStep`, `sam3d.annotate.teacher.TeacherStep`); the classes here are the thin,
 uniform face the executor sees: a frozen dataclass with `name`, `version`, the stage's step or model
 injected, and one method over an episode, `run(work) -> StepOutput`. A step that is cached also says how
 its output becomes JSON (`dump`/`load`) and which part of its config keys the cache (`cache_config`).
@@ -17,9 +17,9 @@ from typing import Any, ClassVar, Protocol, runtime_checkable
 
 import numpy as np
 
-from schemas import codec
-from schemas.manifest import StepRecord, StudentGrid, TokenMaskRule, config_hash
-from schemas.records import EpisodeSubtasks
+from sam3d.schemas import codec
+from sam3d.schemas.manifest import StepRecord, StudentGrid, TokenMaskRule, config_hash
+from sam3d.schemas.records import EpisodeSubtasks
 
 KINDS = ("llm", "detector", "segmenter", "teacher")  # model kinds the summary counts calls of
 
@@ -29,7 +29,7 @@ class EpisodeWork:
     """One episode in flight: the source's episode (small arrays), its decoded frames, and the outputs of
     the steps that ran before."""
 
-    episode: Any  # annotate.sources.Episode
+    episode: Any  # annotate.ingest.Episode
     frames: Mapping[str, np.ndarray]  # camera -> `T H W 3` uint8 RGB
     cameras: tuple[str, ...]
     index_start: int  # LeRobot's global index of frame 0
@@ -106,7 +106,7 @@ class Subtasks:
 
     @classmethod
     def make(cls, decomposer, assignment, model_id: str) -> Subtasks:
-        from annotate.subtasks.step import SubtaskStep
+        from sam3d.annotate.subtasks.step import SubtaskStep
 
         return cls(SubtaskStep(decomposer=_CountingDecomposer(decomposer), assignment=assignment), model_id)
 
@@ -177,7 +177,7 @@ class Grounding:
         return {k: v for k, v in self.step.record().config.items() if k not in _TOKEN_KEYS}
 
     def run(self, work: EpisodeWork) -> StepOutput:
-        from annotate.grounding.step import GroundingEpisode
+        from sam3d.annotate.grounding.step import GroundingEpisode
 
         ep = GroundingEpisode(
             episode_index=work.episode_index,
@@ -202,7 +202,7 @@ class Grounding:
         return {"rows": value.rows, "reasons": value.reasons}
 
     def load(self, obj: Any) -> Grounded:
-        from annotate.grounding.token_mask import token_mask
+        from sam3d.annotate.grounding.token_mask import token_mask
 
         masks = []
         for row in obj["rows"]:

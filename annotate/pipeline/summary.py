@@ -17,8 +17,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from annotate.pipeline.steps import KINDS
-from schemas.layout import chunk_of
+from sam3d.annotate.pipeline.steps import KINDS
+from sam3d.schemas.layout import chunk_of
 
 RECORDS_DIR = "annotate"
 SUMMARY = "annotate_summary.json"

@@ -1,14 +1,14 @@
 """Subtasks: each instruction split into ordered subtasks {text, target, destination}, and every frame of
 an episode assigned to one of them.
 
-    from annotate.subtasks import SubtaskStep, LLMDecomposer, OpenAIChatBackend
+    from sam3d.annotate.subtasks import SubtaskStep, LLMDecomposer, OpenAIChatBackend
     step = SubtaskStep()                                    # rules + gripper events, the defaults
     step = SubtaskStep(decomposer=LLMDecomposer(OpenAIChatBackend(base_url=..., model=...), fallback=True))
     record = step.run(episode)                              # -> schemas.records.EpisodeSubtasks
 """
 
-from annotate.subtasks.backends import BackendError, Completion, LocalCausalLMBackend, OpenAIChatBackend
-from annotate.subtasks.decompose import (
+from sam3d.annotate.subtasks.backends import BackendError, Completion, LocalCausalLMBackend, OpenAIChatBackend
+from sam3d.annotate.subtasks.decompose import (
     Decomposer,
     Decomposition,
     DecompositionError,
@@ -17,17 +17,17 @@ from annotate.subtasks.decompose import (
     SubtaskCache,
     decompose_many,
 )
-from annotate.subtasks.lerobot_language import (
+from sam3d.annotate.subtasks.lerobot_language import (
     LanguageWriteError,
     read_lerobot_episodes,
     read_lerobot_subtask_spans,
     write_lerobot_language,
 )
-from annotate.subtasks.output import SubtaskOutputError, parse_subtasks, subtasks_json_schema
-from annotate.subtasks.prompt import Prompt, load_prompt
-from annotate.subtasks.rules import RuleParseError, decompose_rules
-from annotate.subtasks.step import EpisodeInput, SubtaskEpisode, SubtaskStep
-from annotate.subtasks.temporal import (
+from sam3d.annotate.subtasks.output import SubtaskOutputError, parse_subtasks, subtasks_json_schema
+from sam3d.annotate.subtasks.prompt import Prompt, load_prompt
+from sam3d.annotate.subtasks.rules import RuleParseError, decompose_rules
+from sam3d.annotate.subtasks.step import EpisodeInput, SubtaskEpisode, SubtaskStep
+from sam3d.annotate.subtasks.temporal import (
     Assignment,
     AssignmentConfig,
     assign_frames,

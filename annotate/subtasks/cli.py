@@ -7,7 +7,6 @@ Exit codes: 0 done; 1 no valid decomposition (LLM answers invalid after retries,
 from __future__ import annotations
 
 import json
-import os
 import sys
 from dataclasses import dataclass
 from enum import StrEnum
@@ -15,6 +14,8 @@ from pathlib import Path
 from typing import Any
 
 import typer
+
+from sam3d.schemas.fileio import cache_root
 
 EXIT_DECOMPOSITION = 1
 EXIT_BAD_INPUT = 2
@@ -34,8 +35,7 @@ class Gripper(StrEnum):
 
 
 def default_cache_dir() -> Path:
-    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-    return Path(base) / "sam3d" / "subtasks"
+    return cache_root() / "subtasks"
 
 
 @dataclass(frozen=True)
@@ -69,9 +69,9 @@ class UsageError(ValueError):
 
 def build_decomposer(config: SubtasksConfig):
     """The decomposer the config names (rules, or an LLM backend wrapped with validation/retries/cache)."""
-    from annotate.subtasks.backends import LocalCausalLMBackend, OpenAIChatBackend
-    from annotate.subtasks.decompose import LLMDecomposer, RuleDecomposer, SubtaskCache
-    from annotate.subtasks.prompt import load_prompt
+    from sam3d.annotate.subtasks.backends import LocalCausalLMBackend, OpenAIChatBackend
+    from sam3d.annotate.subtasks.decompose import LLMDecomposer, RuleDecomposer, SubtaskCache
+    from sam3d.annotate.subtasks.prompt import load_prompt
 
     if config.backend == "rules":
         return RuleDecomposer()
@@ -113,7 +113,7 @@ def build_decomposer(config: SubtasksConfig):
 def run(config: SubtasksConfig) -> dict[str, Any]:
     """Decompose `config.instruction` -> {"subtasks": [...]}, or annotate `config.dataset` ->
     {"episodes": [EpisodeSubtasks...]}. Raises UsageError or DecompositionError."""
-    from annotate.subtasks.decompose import DecompositionError
+    from sam3d.annotate.subtasks.decompose import DecompositionError
 
     if (config.instruction is None) == (config.dataset is None):
         raise UsageError("give either an INSTRUCTION or --dataset ROOT")
@@ -132,11 +132,11 @@ def run(config: SubtasksConfig) -> dict[str, Any]:
 
 
 def _run_dataset(config: SubtasksConfig, decomposer) -> dict[str, Any]:
-    from annotate.subtasks.lerobot_language import read_lerobot_episodes, write_lerobot_language
-    from annotate.subtasks.step import SubtaskStep
-    from annotate.subtasks.temporal import AssignmentConfig
-    from schemas import layout
-    from schemas.store import atomic_write
+    from sam3d.annotate.subtasks.lerobot_language import read_lerobot_episodes, write_lerobot_language
+    from sam3d.annotate.subtasks.step import SubtaskStep
+    from sam3d.annotate.subtasks.temporal import AssignmentConfig
+    from sam3d.schemas import layout
+    from sam3d.schemas.fileio import atomic_write
 
     root = Path(config.dataset)
     if not (root / "meta" / "info.json").is_file():
@@ -154,7 +154,7 @@ def _run_dataset(config: SubtasksConfig, decomposer) -> dict[str, Any]:
         it = track(episodes, description="subtasks", transient=True)
     else:
         it = episodes
-    from annotate.subtasks.decompose import DecompositionError
+    from sam3d.annotate.subtasks.decompose import DecompositionError
 
     records = []
     for ep in it:
@@ -289,9 +289,9 @@ def subtasks(
     ),
 ) -> None:
     """Split an instruction into ordered subtasks {text, target, destination}, or annotate a dataset."""
-    from annotate.subtasks.backends import BackendError
-    from annotate.subtasks.decompose import DecompositionError
-    from annotate.subtasks.lerobot_language import LanguageWriteError
+    from sam3d.annotate.subtasks.backends import BackendError
+    from sam3d.annotate.subtasks.decompose import DecompositionError
+    from sam3d.annotate.subtasks.lerobot_language import LanguageWriteError
 
     config = SubtasksConfig(
         instruction=instruction,

@@ -7,23 +7,22 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-import os
-import tempfile
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
-from annotate.subtasks.backends import BackendError, ChatBackend
-from annotate.subtasks.output import (
+from sam3d.annotate.subtasks.backends import BackendError, ChatBackend
+from sam3d.annotate.subtasks.output import (
     DEFAULT_MAX_SUBTASKS,
     SubtaskOutputError,
     parse_subtasks,
     subtasks_json_schema,
 )
-from annotate.subtasks.prompt import Prompt, load_prompt
-from annotate.subtasks.rules import RULES_VERSION, RuleParseError, decompose_rules
-from schemas.records import SubtaskSpec
+from sam3d.annotate.subtasks.prompt import Prompt, load_prompt
+from sam3d.annotate.subtasks.rules import RULES_VERSION, RuleParseError, decompose_rules
+from sam3d.schemas.fileio import atomic_write_json
+from sam3d.schemas.records import SubtaskSpec
 
 log = logging.getLogger(__name__)
 
@@ -107,19 +106,9 @@ class SubtaskCache:
 
     def put(self, key: str, specs: Iterable[SubtaskSpec], meta: dict[str, Any]) -> Path:
         path = self._path(key)
-        path.parent.mkdir(parents=True, exist_ok=True)
         data = {**meta, "subtasks": [s.model_dump() for s in specs]}
-        # Unique temp name in the same folder: several workers may fill the cache at once.
-        fd, tmp = tempfile.mkstemp(prefix=f".{key[:8]}.", suffix=".tmp", dir=path.parent)
-        try:
-            with os.fdopen(fd, "w", encoding="utf-8") as f:
-                json.dump(data, f, indent=1)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        # A unique temporary name (atomic_write's): several workers may fill the cache at once.
+        atomic_write_json(path, data, indent=1)
         return path
 
 

@@ -11,7 +11,6 @@ kept. The rewrite goes through lerobot's `LanguageColumnsWriter` (atomic per sha
 from __future__ import annotations
 
 import json
-import os
 import tempfile
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
@@ -20,7 +19,8 @@ from typing import Any
 
 import numpy as np
 
-from schemas.records import EpisodeSubtasks
+from sam3d.schemas.fileio import atomic_write
+from sam3d.schemas.records import EpisodeSubtasks
 
 
 class LanguageWriteError(ValueError):
@@ -63,19 +63,6 @@ def _existing_language(path: Path) -> tuple[list[Any] | None, list[Any] | None]:
     table = pq.read_table(path, columns=cols)
     get = lambda c: table.column(c).to_pylist() if c in cols else None  # noqa: E731
     return get(LANGUAGE_PERSISTENT), get(LANGUAGE_EVENTS)
-
-
-def _atomic_json(path: Path, data: Any) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            json.dump(data, f, indent=4, ensure_ascii=False)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def write_lerobot_language(root: str | Path, episodes: Iterable[EpisodeSubtasks]) -> list[Path]:
@@ -139,7 +126,7 @@ def write_lerobot_language(root: str | Path, episodes: Iterable[EpisodeSubtasks]
     features = {**info.features, **language_feature_info()}
     if features != info.features:
         info.features = features
-        _atomic_json(info_path, info.to_dict())
+        atomic_write(info_path, json.dumps(info.to_dict(), indent=4, ensure_ascii=False))
     return written
 
 
@@ -176,7 +163,7 @@ def read_lerobot_episodes(root: str | Path, use_dataset_spans: bool = True) -> I
     from lerobot.annotations.steerable_pipeline.reader import iter_episodes
     from lerobot.datasets.io_utils import load_info
 
-    from annotate.subtasks.step import EpisodeInput
+    from sam3d.annotate.subtasks.step import EpisodeInput
 
     root = Path(root)
     info = load_info(root)

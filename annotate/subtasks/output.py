@@ -9,8 +9,8 @@ from typing import Any
 
 import jsonschema
 
-from annotate.subtasks.rules import DETERMINERS, TOKEN_RE, clean_phrase, singular
-from schemas.records import SubtaskSpec
+from sam3d.annotate.subtasks.rules import DETERMINERS, TOKEN_RE, clean_phrase, singular
+from sam3d.schemas.records import SubtaskSpec
 
 DEFAULT_MAX_SUBTASKS = 8
 MAX_TEXT_CHARS = 300

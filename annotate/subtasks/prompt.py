@@ -36,7 +36,7 @@ class Prompt:
 
 def load_prompt(name: str = DEFAULT_PROMPT) -> Prompt:
     """Load a packaged prompt by name (`annotate/subtasks/prompts/<name>.txt`)."""
-    files = resources.files("annotate.subtasks") / "prompts"
+    files = resources.files("sam3d.annotate.subtasks") / "prompts"
     path = files / f"{name}.txt"
     if not path.is_file():
         known = sorted(p.name.removesuffix(".txt") for p in files.iterdir() if p.name.endswith(".txt"))

@@ -17,7 +17,7 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass, field
 
-from schemas.records import SubtaskSpec
+from sam3d.schemas.records import SubtaskSpec
 
 RULES_VERSION = "1"
 

@@ -10,9 +10,15 @@ from typing import Any, ClassVar, Protocol
 
 import numpy as np
 
-from annotate.subtasks.decompose import Decomposer, Decomposition, RuleDecomposer
-from annotate.subtasks.temporal import Assignment, AssignmentConfig, assign_frames, tile_spans, to_subtasks
-from schemas.records import EpisodeSubtasks, Subtask
+from sam3d.annotate.subtasks.decompose import Decomposer, Decomposition, RuleDecomposer
+from sam3d.annotate.subtasks.temporal import (
+    Assignment,
+    AssignmentConfig,
+    assign_frames,
+    tile_spans,
+    to_subtasks,
+)
+from sam3d.schemas.records import EpisodeSubtasks, Subtask
 
 
 class SpanLike(Protocol):
@@ -22,7 +28,7 @@ class SpanLike(Protocol):
 
 
 class SubtaskEpisode(Protocol):
-    """What the step reads of an episode (`annotate.sources.Episode` has all of it)."""
+    """What the step reads of an episode (`sam3d.annotate.ingest.Episode` has all of it)."""
 
     episode_index: int
     instruction: str

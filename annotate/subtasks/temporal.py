@@ -15,7 +15,7 @@ from typing import Literal
 
 import numpy as np
 
-from schemas.records import Subtask, SubtaskSpec
+from sam3d.schemas.records import Subtask, SubtaskSpec
 
 Method = Literal["gripper_events", "proportional", "dataset_spans", "single"]
 

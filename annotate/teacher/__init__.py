@@ -40,5 +40,5 @@ __all__ = sorted(_EXPORTS)
 
 def __getattr__(name: str):
     if name in _EXPORTS:
-        return getattr(importlib.import_module(f"annotate.teacher.{_EXPORTS[name]}"), name)
-    raise AttributeError(f"module 'annotate.teacher' has no attribute {name!r}")
+        return getattr(importlib.import_module(f"sam3d.annotate.teacher.{_EXPORTS[name]}"), name)
+    raise AttributeError(f"module 'sam3d.annotate.teacher' has no attribute {name!r}")

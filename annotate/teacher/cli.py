@@ -67,7 +67,7 @@ class InitConfig:
 
 
 def run_convert(config: ConvertConfig) -> Path:
-    from annotate.teacher.weights import convert_checkpoint
+    from sam3d.annotate.teacher.weights import convert_checkpoint
 
     return convert_checkpoint(
         config.checkpoint,
@@ -83,7 +83,7 @@ def run_convert(config: ConvertConfig) -> Path:
 
 
 def run_init(config: InitConfig) -> Path:
-    from annotate.teacher.weights import TEACHER_WEIGHTS, TeacherError, write_random_teacher
+    from sam3d.annotate.teacher.weights import TEACHER_WEIGHTS, TeacherError, write_random_teacher
 
     if (config.out / TEACHER_WEIGHTS).exists() and not config.overwrite:
         raise TeacherError(f"{config.out} already holds a teacher; pass --overwrite to replace it")
@@ -92,7 +92,7 @@ def run_init(config: InitConfig) -> Path:
 
 def describe(path: Path) -> dict:
     """What `sam3d teacher info` prints: name, architecture, projection, provenance, weights hash."""
-    from annotate.teacher.weights import load_teacher_model
+    from sam3d.annotate.teacher.weights import load_teacher_model
 
     model, info, sha = load_teacher_model(path)
     return {
@@ -151,7 +151,7 @@ def convert_cmd(
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing teacher folder."),
 ) -> None:
     """Convert a checkpoint into a teacher folder (the only command that may open a pickle)."""
-    from annotate.teacher.weights import TeacherError
+    from sam3d.annotate.teacher.weights import TeacherError
 
     cfg = ConvertConfig(
         checkpoint,
@@ -188,7 +188,7 @@ def init_cmd(
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing teacher folder."),
 ) -> None:
     """Write a teacher folder with random weights of the real architecture (never for real targets)."""
-    from annotate.teacher.weights import TeacherError
+    from sam3d.annotate.teacher.weights import TeacherError
 
     try:
         path = run_init(InitConfig(out, preset.value, seed, projection, overwrite))
@@ -203,7 +203,7 @@ def info_cmd(
     as_json: bool = typer.Option(False, "--json", help="Print the description as JSON."),
 ) -> None:
     """Load a teacher strictly and describe it."""
-    from annotate.teacher.weights import TeacherError
+    from sam3d.annotate.teacher.weights import TeacherError
 
     try:
         info = describe(path)

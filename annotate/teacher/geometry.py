@@ -8,7 +8,7 @@ The teacher sees a square **window** of the frame (frame pixel coordinates, out-
 The window is resized to 518 px, so teacher token `(i, j)` of the `G x G` grid (G = 37) is centred at
 `(y0 + (i + 0.5) * side / G, x0 + (j + 0.5) * side / G)` in the frame.
 
-The student (pi0) letterboxes the frame into 224 x 224 (`schemas.grid.Letterbox`): cell `(r, c)` of its
+The student (pi0) letterboxes the frame into 224 x 224 (`sam3d.schemas.grid.Letterbox`): cell `(r, c)` of its
 16 x 16 grid is centred at canvas pixel `((r + 0.5) * 14, (c + 0.5) * 14)`, which maps back into the frame
 through the letterbox's offset and scale. Cells over the letterbox padding show no image and get no target.
 
@@ -28,8 +28,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from schemas.grid import Letterbox, valid_cells
-from schemas.manifest import StudentGrid
+from sam3d.schemas.grid import Letterbox, valid_cells
+from sam3d.schemas.manifest import StudentGrid
 
 
 @dataclass(frozen=True)

@@ -9,12 +9,12 @@ from typing import Any, ClassVar, Protocol
 
 import numpy as np
 
-from annotate.teacher.teacher import TargetConfig, Teacher, TeacherInputError
-from schemas.manifest import StudentGrid, TeacherSpec
+from sam3d.annotate.teacher.teacher import TargetConfig, Teacher, TeacherInputError
+from sam3d.schemas.manifest import StudentGrid, TeacherSpec
 
 
 class FramesEpisode(Protocol):
-    """What the step reads of an episode (`annotate.sources.Episode` has all of it)."""
+    """What the step reads of an episode (`sam3d.annotate.ingest.Episode` has all of it)."""
 
     episode_index: int
     camera_keys: tuple[str, ...]

@@ -7,7 +7,7 @@
 
 Targets follow the seed exactly: the teacher's last-block tokens (SAM 3D's DINOv2 output, optionally
 through SAM 3D's projection), the global and register tokens dropped, the 37 x 37 grid resized to the
-student's 16 x 16 by bilinear interpolation (geometry in `annotate.teacher.geometry`), L2-normalised per
+student's 16 x 16 by bilinear interpolation (geometry in `sam3d.annotate.teacher.geometry`), L2-normalised per
 token, object tokens only. Frames are batched whatever camera they come from (every input is resized to
 518 px); frames without object tokens never reach the network.
 """
@@ -23,10 +23,10 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from annotate.teacher.arch import TeacherModel
-from annotate.teacher.geometry import Resampling, Window, crop_window, full_window, resampling
-from annotate.teacher.weights import TeacherError, TeacherInfo, load_teacher_model
-from schemas.manifest import StudentGrid, TeacherSpec
+from sam3d.annotate.teacher.arch import TeacherModel
+from sam3d.annotate.teacher.geometry import Resampling, Window, crop_window, full_window, resampling
+from sam3d.annotate.teacher.weights import TeacherError, TeacherInfo, load_teacher_model
+from sam3d.schemas.manifest import StudentGrid, TeacherSpec
 
 # DINOv2's (and SAM 3D's `Dino`) input normalisation.
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -223,7 +223,7 @@ class Teacher:
         """Object-token targets for `B` camera frames (any mix of cameras and sizes).
 
         frames: B arrays `H W 3` uint8 RGB, in the dataset's stored orientation.
-        token_masks: `B L` bool on the student grid (`schemas.grid.token_mask`), raster order.
+        token_masks: `B L` bool on the student grid (`sam3d.schemas.grid.token_mask`), raster order.
         masks: B pixel masks `H W` bool (crop mode; None entries allowed where the token mask is empty).
         In full mode the output token mask equals the input; in crop mode object cells whose centre falls
         outside the crop window are dropped from it. `names` label the frames in error messages."""
@@ -257,7 +257,7 @@ class Teacher:
                 if outside.any() and config.input_mode == "full":
                     raise TeacherInputError(
                         f"{label[j]}: the token mask marks {int(outside.sum())} cells that show no image (letterbox "
-                        "padding); token masks must come from schemas.grid.token_mask on this frame's size"
+                        "padding); token masks must come from sam3d.schemas.grid.token_mask on this frame's size"
                     )
                 m = token_masks[i] & valid_np[j]
                 out_mask[i], out_valid[i], all_windows[i] = m, valid_np[j], windows[j]

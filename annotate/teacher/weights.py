@@ -16,7 +16,6 @@ Layouts read:
 
 from __future__ import annotations
 
-import hashlib
 import json
 import pickle
 import re
@@ -27,8 +26,15 @@ from typing import Any
 
 import torch
 
-from annotate.teacher.arch import PRESETS, TIMM_NAMES, ProjectionArch, TeacherModel, ViTArch, llama_hidden_dim
-from schemas.store import atomic_write
+from sam3d.annotate.teacher.arch import (
+    PRESETS,
+    TIMM_NAMES,
+    ProjectionArch,
+    TeacherModel,
+    ViTArch,
+    llama_hidden_dim,
+)
+from sam3d.schemas.fileio import atomic_write, sha256_file
 
 TEACHER_JSON = "teacher.json"
 TEACHER_WEIGHTS = "teacher.safetensors"
@@ -96,14 +102,6 @@ class TeacherInfo:
             )
         except (ValueError, KeyError, TypeError) as e:
             raise TeacherError(f"{where}: bad teacher config: {e}") from e
-
-
-def sha256_file(path: Path, chunk: int = 1 << 22) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(chunk):
-            h.update(block)
-    return h.hexdigest()
 
 
 # ---------------------------------------------------------------------------------------------------

@@ -5,7 +5,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from schemas import codec, layout
+from sam3d.schemas import codec, layout
 
 masks = st.tuples(st.integers(0, 40), st.integers(0, 40)).flatmap(lambda hw: arrays(bool, hw))
 

@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from sam3d_cli import app
-from schemas import codec
-from schemas.manifest import Manifest, SourceRef, StepRecord, StudentGrid, TeacherSpec, config_hash
-from schemas.records import EpisodeSubtasks, Subtask
-from schemas.store import StoreError, StoreReader, StoreWriter
+from sam3d.cli import app
+from sam3d.schemas import codec
+from sam3d.schemas.manifest import Manifest, SourceRef, StepRecord, StudentGrid, TeacherSpec, config_hash
+from sam3d.schemas.records import EpisodeSubtasks, Subtask
+from sam3d.schemas.store import StoreError, StoreReader, StoreWriter
 
 
 def _manifest(**kw) -> Manifest:
@@ -133,7 +133,7 @@ def _subtasks(ep, n):
 
 @pytest.mark.parametrize("dtype", ["float32", "float16", "int8"])
 def test_reader_returns_what_was_written(tmp_path, dtype):
-    from schemas.manifest import TokenPackSpec
+    from sam3d.schemas.manifest import TokenPackSpec
 
     m = _manifest(token_pack=TokenPackSpec(dtype=dtype, per_token_scale=dtype == "int8"))
     writer = StoreWriter.create(tmp_path, m)
@@ -189,7 +189,7 @@ def test_every_command_explains_every_option():
     import click
     import typer
 
-    from sam3d_cli import COMMANDS, LazyGroup
+    from sam3d.cli import COMMANDS, LazyGroup
 
     runner = CliRunner()
     root = runner.invoke(app, ["--help"])
@@ -216,9 +216,9 @@ def test_every_command_explains_every_option():
 
 
 def test_writer_drops_a_cut_off_journal_line_and_packs_are_reproducible(tmp_path):
-    from schemas import layout
-    from schemas.store import pack_metadata
-    from schemas.verify import verify_store
+    from sam3d.schemas import layout
+    from sam3d.schemas.store import pack_metadata
+    from sam3d.schemas.verify import verify_store
 
     m = _manifest()
     rng = np.random.default_rng(3)

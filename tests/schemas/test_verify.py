@@ -9,14 +9,15 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from schemas import layout
-from schemas.store import StoreReader, atomic_write, read_journal, sha256_file
-from schemas.verify import COMPLETE, CORRUPT, INCOMPLETE, verify_store
+from sam3d.schemas import layout
+from sam3d.schemas.fileio import atomic_write, sha256_file
+from sam3d.schemas.store import StoreReader, read_journal
+from sam3d.schemas.verify import COMPLETE, CORRUPT, INCOMPLETE, verify_store
 
 
 @pytest.fixture(scope="module")
 def good_store(tmp_path_factory, synthetic_episodes):
-    from annotate.samples import write_sample_store
+    from fixtures.store import write_sample_store
 
     root = tmp_path_factory.mktemp("store") / "features"
     write_sample_store(root, "/nonexistent/dataset", synthetic_episodes[:2], dim=32)
@@ -128,7 +129,7 @@ def test_wrong_format_version_is_corrupt(store):
 
 
 def test_newer_minor_version_is_refused_older_accepted(store):
-    from schemas.version import FORMAT_VERSION, is_compatible
+    from sam3d.schemas.version import FORMAT_VERSION, is_compatible
 
     major, minor = map(int, FORMAT_VERSION.split("."))
     assert is_compatible(f"{major}.{minor}") and not is_compatible(f"{major}.{minor + 1}")
@@ -147,12 +148,12 @@ def test_bad_checksum_is_corrupt(store):
 
 def test_cli_exit_codes_and_messages(store):
     ok = subprocess.run(
-        [sys.executable, "-m", "sam3d_cli", "verify", str(store)], capture_output=True, text=True
+        [sys.executable, "-m", "sam3d.cli", "verify", str(store)], capture_output=True, text=True
     )
     assert ok.returncode == 0 and "complete" in ok.stdout
     (store / layout.episode_path("subtasks", 0)).unlink()
     bad = subprocess.run(
-        [sys.executable, "-m", "sam3d_cli", "verify", str(store)], capture_output=True, text=True
+        [sys.executable, "-m", "sam3d.cli", "verify", str(store)], capture_output=True, text=True
     )
     assert bad.returncode == 1
     assert "episode_000000.json" in bad.stderr and "missing" in bad.stderr

@@ -29,8 +29,8 @@ def make_align_config():
     sequences: unit tests of the policy need no 224 px grid)."""
     from lerobot.configs import FeatureType, PolicyFeature
 
-    from train.policy.configuration_pi0_align import PI0AlignConfig
-    from train.tiny import TinyPi0Spec
+    from sam3d.train.policy.configuration_pi0_align import PI0AlignConfig
+    from sam3d.train.tiny import TinyPi0Spec
 
     def make(**kw):
         base = dict(
@@ -67,7 +67,7 @@ def make_batch():
     empty) with unit teacher tokens."""
     import torch
 
-    from train.policy.modeling_pi0_align import ALIGN_MASK, ALIGN_TOKENS
+    from sam3d.train.policy.modeling_pi0_align import ALIGN_MASK, ALIGN_TOKENS
 
     def make(cfg, b=2, seed=0, targets=True):
         g = torch.Generator().manual_seed(seed)
@@ -93,7 +93,7 @@ def make_batch():
 @pytest.fixture(scope="session")
 def tiny_cfg():
     """`tiny_cfg(store, out, **overrides)` -> the `tiny` preset's TrainConfig, with batch 2 for speed."""
-    from train.presets import preset
+    from sam3d.train.presets import preset
 
     def make(store: Path, out: Path, **kw):
         kw.setdefault("batch_size", 2)
@@ -105,6 +105,6 @@ def tiny_cfg():
 @pytest.fixture(scope="session")
 def aligned_run(tmp_path_factory, sample_store, tiny_cfg) -> Path:
     """50 steps of the tiny preset as it is (batch 4) on the sample store (read-only for tests)."""
-    from train.loop import run
+    from sam3d.train.loop import run
 
     return run(tiny_cfg(sample_store, tmp_path_factory.mktemp("runs") / "aligned", steps=50, batch_size=4))

@@ -12,13 +12,21 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from train.probe import ProbeConfig, ProbeError, fit_probe, layer_image_tokens, split_episodes, target_module
+from sam3d.train.probe import (
+    ProbeConfig,
+    ProbeError,
+    fit_probe,
+    layer_image_tokens,
+    split_episodes,
+    target_module,
+)
 
 
 def _probe_store(root: Path, n_episodes: int, n_frames: int) -> Path:
     """Episodes alternating between two single-step tasks (so held-out episodes show objects the probe has
     seen), images stored as PNG frames (fast to read); the sample store's colour-teacher targets."""
-    from annotate.samples import make_episode, write_lerobot_dataset, write_sample_store
+    from fixtures.store import write_sample_store
+    from sam3d.demo.sample import make_episode, write_lerobot_dataset
 
     eps = [make_episode(seed=i, n_frames=n_frames, task=i % 2) for i in range(n_episodes)]
     write_lerobot_dataset(root / "ds", eps, use_videos=False)
@@ -27,8 +35,8 @@ def _probe_store(root: Path, n_episodes: int, n_frames: int) -> Path:
 
 
 def _train(store: Path, out: Path, steps: int, alpha: float | None = None, seed: int = 42) -> Path:
-    from train.loop import run
-    from train.presets import preset
+    from sam3d.train.loop import run
+    from sam3d.train.presets import preset
 
     cfg = preset("tiny", cache=str(store), out=str(out), steps=steps, seed=seed)
     if alpha is not None:
@@ -57,7 +65,7 @@ def test_probe_features_are_the_tokens_the_training_pass_aligns(probe_case):
     where `PI0AlignPolicy` computes its alignment loss."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from train.eval.policy import load_policy
+    from sam3d.train.eval.policy import load_policy
 
     store, run_dir = probe_case
     policy, pre, _ = load_policy(run_dir, "cpu")
@@ -84,7 +92,7 @@ def test_probe_features_are_the_tokens_the_training_pass_aligns(probe_case):
 def test_probe_run_writes_outputs_and_learns_more_than_a_constant(probe_case, tmp_path):
     """Two names for one checkpoint give identical results (deterministic); the probe's held-out loss beats the
     best constant direction (the mean train target), so it read something from the features."""
-    from train.probe import run
+    from sam3d.train.probe import run
 
     store, run_dir = probe_case
     out = tmp_path / "probe"
@@ -112,7 +120,7 @@ def test_probe_run_writes_outputs_and_learns_more_than_a_constant(probe_case, tm
     assert set(res["holdout_episodes"]).isdisjoint(res["train_episodes"])
 
     # The constant baseline on the same held-out tokens.
-    from schemas.store import StoreReader
+    from sam3d.schemas.store import StoreReader
 
     reader = StoreReader(store)
     held = np.concatenate([reader.rows(e).column("index").to_numpy() for e in res["holdout_episodes"]])
@@ -134,7 +142,7 @@ def test_fit_probe_refuses_empty_splits_and_unknown_norm():
 
 
 def test_cli_errors_name_the_problem(tmp_path, probe_case):
-    from sam3d_cli import app
+    from sam3d.cli import app
 
     store, run_dir = probe_case
     r = CliRunner().invoke(app, ["probe", "--policy", str(run_dir), "--cache", str(tmp_path / "nostore")])
@@ -155,7 +163,7 @@ def test_aligned_policy_has_lower_probe_loss_than_the_same_policy_trained_withou
     batch 4) with the alignment loss (alpha 0.25) and without it (alpha 0), otherwise identical; the probe
     (300 steps, hidden 256) on held-out episodes for split/probe seeds 0, 1, 2. Measured here: baseline
     0.084 / 0.070 / 0.042, aligned 0.071 / 0.056 / 0.033."""
-    from train.probe import run
+    from sam3d.train.probe import run
 
     store = _probe_store(tmp_path, n_episodes=8, n_frames=20)
     aligned = _train(store, tmp_path / "aligned", steps=30, seed=42)

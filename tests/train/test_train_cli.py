@@ -14,7 +14,7 @@ from typer.testing import CliRunner
 
 ROOT = Path(__file__).resolve().parents[2]
 FORBIDDEN = (
-    "annotate",  # stage one
+    "sam3d.annotate",  # stage one
     "transformers.models.grounding_dino",  # detector
     "transformers.models.sam",  # SAM / SAM2 segmenters
     "transformers.models.sam2",
@@ -29,7 +29,7 @@ FORBIDDEN = (
 
 SCRIPT = """
 import json, sys
-from sam3d_cli import app
+from sam3d.cli import app
 store, run, out, modules = sys.argv[1:5]
 codes = [
     app(["train", "--cache", store, "--out", run, "--steps", "2", "--batch-size", "2"], standalone_mode=False),
@@ -73,13 +73,13 @@ def test_train_resume_and_export_from_the_command_line(cli_session):
 def test_training_process_imported_no_annotation_teacher_detector_or_llm_code(cli_session):
     _, _, result = cli_session
     modules = result["modules"]
-    assert "train.loop" in modules and "lerobot.policies.pi0.modeling_pi0" in modules  # it did train
+    assert "sam3d.train.loop" in modules and "lerobot.policies.pi0.modeling_pi0" in modules  # it did train
     bad = [m for m in modules if any(m == f or m.startswith(f + ".") for f in FORBIDDEN)]
     assert not bad, f"the training process imported {bad}"
 
 
 def test_help_explains_every_option():
-    from sam3d_cli import app
+    from sam3d.cli import app
 
     runner = CliRunner()
     for cmd, options in (
@@ -97,7 +97,7 @@ def test_help_explains_every_option():
 
 
 def test_bad_input_exits_2_with_a_clear_message(tmp_path, sample_store):
-    from sam3d_cli import app
+    from sam3d.cli import app
 
     runner = CliRunner()
     res = runner.invoke(app, ["train", "--cache", str(tmp_path / "nope"), "--out", str(tmp_path / "r")])
@@ -127,7 +127,7 @@ def test_ddp_under_torchrun_resumes_exactly(sample_store, tmp_path):
             "--nproc-per-node",
             "2",
             "-m",
-            "sam3d_cli",
+            "sam3d.cli",
             "train",
             "--cache",
             str(sample_store),

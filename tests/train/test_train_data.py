@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from schemas.store import StoreReader
-from train.data import (
+from sam3d.schemas.store import StoreReader
+from sam3d.train.data import (
     EpochSampler,
     SeededItems,
     StoreMismatchError,
@@ -17,7 +17,7 @@ from train.data import (
     check_store,
     open_dataset_meta,
 )
-from train.policy.modeling_pi0_align import ALIGN_MASK, ALIGN_TOKENS
+from sam3d.train.policy.modeling_pi0_align import ALIGN_MASK, ALIGN_TOKENS
 
 
 @pytest.fixture(scope="module")
@@ -28,8 +28,8 @@ def dataset(lerobot_dataset_root):
 
 
 def test_join_attaches_each_frames_targets_through_the_preprocessor(sample_store, dataset, make_align_config):
-    from train.policy.processor_pi0_align import make_pi0_align_pre_post_processors
-    from train.tiny import make_tiny_tokenizer
+    from sam3d.train.policy.processor_pi0_align import make_pi0_align_pre_post_processors
+    from sam3d.train.tiny import make_tiny_tokenizer
 
     store = StoreReader(sample_store)
     picks = [0, 6, 45, 119]  # frame 6 is a 'target not found' frame (every 7th)
@@ -56,7 +56,7 @@ def test_join_attaches_each_frames_targets_through_the_preprocessor(sample_store
 def test_frames_without_store_rows_get_an_empty_mask(
     tmp_path, lerobot_dataset_root, synthetic_episodes, dataset
 ):
-    from annotate.samples import write_sample_store
+    from fixtures.store import write_sample_store
 
     part = tmp_path / "part"
     write_sample_store(
@@ -69,7 +69,7 @@ def test_frames_without_store_rows_get_an_empty_mask(
 
 
 def _store_with(tmp_path, lerobot_dataset_root, episodes, **kw):
-    from annotate.samples import write_sample_store
+    from fixtures.store import write_sample_store
 
     root = tmp_path / "store"
     write_sample_store(root, lerobot_dataset_root, episodes, **kw)
@@ -88,9 +88,9 @@ def _store_with(tmp_path, lerobot_dataset_root, episodes, **kw):
 def test_mismatching_store_is_refused_before_training(
     case, expect, tmp_path, lerobot_dataset_root, synthetic_episodes, tiny_cfg
 ):
-    from annotate.samples import make_episode
-    from schemas.manifest import StudentGrid
-    from train.loop import run
+    from sam3d.demo.sample import make_episode
+    from sam3d.schemas.manifest import StudentGrid
+    from sam3d.train.loop import run
 
     eps = synthetic_episodes[:1]
     if case == "teacher_dim":
@@ -152,7 +152,7 @@ def test_epoch_sampler_resumes_mid_epoch_and_shards_ranks():
 def test_seeded_items_make_augmentation_a_function_of_epoch_and_sample(dataset):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from train.data import color_jitter
+    from sam3d.train.data import color_jitter
 
     jittered = LeRobotDataset(
         "sam3d/synthetic", root=dataset.root, video_backend="pyav", image_transforms=color_jitter()
@@ -169,7 +169,7 @@ def test_seeded_items_make_augmentation_a_function_of_epoch_and_sample(dataset):
 
 
 def test_store_of_another_dataset_is_refused(tmp_path, lerobot_dataset_root, make_align_config):
-    from annotate.samples import make_episode
+    from sam3d.demo.sample import make_episode
 
     # An episode of 20 frames annotated as episode 0, whose dataset episode has 30.
     root = _store_with(tmp_path, lerobot_dataset_root, [make_episode(seed=0, n_frames=20)], dim=64)

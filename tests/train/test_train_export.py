@@ -8,8 +8,8 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from train.export import ExportConfig, ExportError, load_plain_pi0
-from train.export import run as export
+from sam3d.train.export import ExportConfig, ExportError, load_plain_pi0
+from sam3d.train.export import run as export
 
 
 @pytest.fixture(scope="module")
@@ -46,8 +46,8 @@ def test_plain_pi0_from_pretrained_gives_the_aligned_policys_actions(
     from lerobot.processor import PolicyProcessorPipeline
     from lerobot.processor.converters import policy_action_to_transition, transition_to_policy_action
 
-    from train.policy.modeling_pi0_align import PI0AlignPolicy
-    from train.tiny import tiny_pi0, tiny_spec_of
+    from sam3d.train.policy.modeling_pi0_align import PI0AlignPolicy
+    from sam3d.train.tiny import tiny_pi0, tiny_spec_of
 
     aligned = PI0AlignPolicy.from_pretrained(aligned_run / "checkpoints" / "last" / "pretrained_model")
     with tiny_pi0(tiny_spec_of(exported)):
@@ -93,7 +93,7 @@ def test_export_refuses_what_it_cannot_export(exported, aligned_run, tmp_path):
 
 def test_training_starts_from_a_plain_pi0_checkpoint(exported, sample_store, tiny_cfg, tmp_path):
     """`--init` with a plain pi0 (as lerobot/pi0_base is): every base weight is the checkpoint's."""
-    from train.loop import run
+    from sam3d.train.loop import run
 
     out = run(tiny_cfg(sample_store, tmp_path / "init", steps=1, init=str(exported), lr=1e-12, lr_end=1e-13))
     base = load_file(str(exported / "model.safetensors"))

@@ -9,9 +9,9 @@ import math
 import pytest
 import torch
 
-from train.checkpoint import RunDirError
-from train.loop import SetupError, openpi_schedule
-from train.metrics import read_metrics
+from sam3d.train.checkpoint import RunDirError
+from sam3d.train.loop import SetupError, openpi_schedule
+from sam3d.train.metrics import read_metrics
 
 
 def test_align_loss_falls_and_every_output_is_written(aligned_run):
@@ -61,10 +61,10 @@ def test_trained_policy_has_a_lower_align_loss_than_an_untrained_one(aligned_run
     """Noise-free: the same eval batches and the same flow noise through the untrained and the trained policy."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from schemas.store import StoreReader
-    from train.data import TargetJoin, dataset_root
-    from train.policy.modeling_pi0_align import PI0AlignPolicy
-    from train.policy.processor_pi0_align import make_pi0_align_pre_post_processors
+    from sam3d.schemas.store import StoreReader
+    from sam3d.train.data import TargetJoin, dataset_root
+    from sam3d.train.policy.modeling_pi0_align import PI0AlignPolicy
+    from sam3d.train.policy.processor_pi0_align import make_pi0_align_pre_post_processors
 
     trained = PI0AlignPolicy.from_pretrained(
         aligned_run / "checkpoints" / "last" / "pretrained_model"
@@ -91,7 +91,7 @@ def test_trained_policy_has_a_lower_align_loss_than_an_untrained_one(aligned_run
 
 
 def test_learning_rate_follows_openpis_schedule(aligned_run, tiny_cfg):
-    from train.presets import preset
+    from sam3d.train.presets import preset
 
     cfg = preset("tiny")
     f = openpi_schedule(cfg)
@@ -112,7 +112,7 @@ def test_learning_rate_follows_openpis_schedule(aligned_run, tiny_cfg):
 @pytest.fixture(scope="module")
 def resume_runs(tmp_path_factory, sample_store, tiny_cfg):
     """4 steps straight, and 2 steps then `resume` to 4; batch 1 x 2 accumulated micro-batches."""
-    from train.loop import run
+    from sam3d.train.loop import run
 
     base = tmp_path_factory.mktemp("resume")
     kw = dict(batch_size=1, grad_accum=2)
@@ -141,7 +141,7 @@ def test_resume_gives_the_same_losses_as_a_straight_run(resume_runs):
 
 
 def test_run_folder_rules(resume_runs, sample_store, tiny_cfg, tmp_path):
-    from train.loop import run
+    from sam3d.train.loop import run
 
     straight, _, _ = resume_runs
     with pytest.raises(RunDirError, match="already holds a training run"):
@@ -167,7 +167,7 @@ def test_run_folder_rules(resume_runs, sample_store, tiny_cfg, tmp_path):
 def test_bf16_gradient_checkpointing_and_ema(tmp_path, sample_store, tiny_cfg):
     from safetensors.torch import load_file
 
-    from train.loop import run
+    from sam3d.train.loop import run
 
     out = run(
         tiny_cfg(
@@ -187,8 +187,8 @@ def test_bf16_gradient_checkpointing_and_ema(tmp_path, sample_store, tiny_cfg):
     assert not torch.equal(ema[k], raw[k])
 
     # `sam3d export` takes the EMA weights by default when the run kept them (as openpi evaluates EMA).
-    from train.export import ExportConfig
-    from train.export import run as export
+    from sam3d.train.export import ExportConfig
+    from sam3d.train.export import run as export
 
     plain = load_file(
         str(export(ExportConfig(checkpoint=str(out), out=str(tmp_path / "exp"))) / "model.safetensors")

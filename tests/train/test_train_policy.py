@@ -5,8 +5,8 @@ from __future__ import annotations
 import pytest
 import torch
 
-from train.losses import masked_normalized_mse
-from train.policy.modeling_pi0_align import (
+from sam3d.train.losses import masked_normalized_mse
+from sam3d.train.policy.modeling_pi0_align import (
     ALIGN_MASK,
     ALIGN_TOKENS,
     PI0AlignPolicy,
@@ -165,7 +165,7 @@ def plain_tiny_checkpoint(tmp_path_factory, make_align_config):
     """A tiny plain pi0 (lerobot's PI0Policy) saved with save_pretrained."""
     from lerobot.policies.pi0 import PI0Config, PI0Policy
 
-    from train.tiny import tiny_pi0
+    from sam3d.train.tiny import tiny_pi0
 
     align_cfg = make_align_config()
     cfg = PI0Config(**{k: getattr(align_cfg, k) for k in PI0Config.__dataclass_fields__ if k != "type"})
@@ -197,7 +197,7 @@ def test_base_checkpoints_with_tied_embeddings_load_but_never_without_the_embedd
 ):
     from safetensors.torch import load_file, save_file
 
-    from train.policy.modeling_pi0_align import BASE_INIT_MAY_MISS
+    from sam3d.train.policy.modeling_pi0_align import BASE_INIT_MAY_MISS
 
     path, base = plain_tiny_checkpoint
     state = load_file(str(path / "model.safetensors"))
@@ -232,7 +232,7 @@ def test_base_checkpoints_with_tied_embeddings_load_but_never_without_the_embedd
 def test_mismatching_or_missing_checkpoints_are_refused(plain_tiny_checkpoint, make_align_config, tmp_path):
     from safetensors.torch import load_file, save_file
 
-    from train.tiny import TinyPi0Spec
+    from sam3d.train.tiny import TinyPi0Spec
 
     path, _ = plain_tiny_checkpoint
     # Other sizes (a wider Gemma): shape mismatches, not a partially random model.
@@ -274,10 +274,10 @@ def test_aligned_checkpoint_round_trip(make_align_config, tmp_path):
 def test_pi0_libero_preset_builds_the_real_size_policy(sample_store, tmp_path):
     """The real recipe's policy, built on the meta device (no memory): Gemma-2B with the hook on layer 12's
     output, the 2048 -> 2048 -> 1024 projector, the empty third camera slot; the 64-d sample store is refused."""
-    from schemas.store import StoreReader
-    from train.data import StoreMismatchError, check_store, open_dataset_meta
-    from train.loop import build_policy_config
-    from train.presets import preset
+    from sam3d.schemas.store import StoreReader
+    from sam3d.train.data import StoreMismatchError, check_store, open_dataset_meta
+    from sam3d.train.loop import build_policy_config
+    from sam3d.train.presets import preset
 
     store = StoreReader(sample_store)
     meta = open_dataset_meta(store)
@@ -300,7 +300,7 @@ def test_pi0_libero_preset_builds_the_real_size_policy(sample_store, tmp_path):
 def test_tiny_pi0_patch_is_scoped_and_nests_only_with_the_same_spec(make_align_config):
     from lerobot.policies.pi0 import modeling_pi0 as m
 
-    from train.tiny import TinyPi0Spec, tiny_pi0
+    from sam3d.train.tiny import TinyPi0Spec, tiny_pi0
 
     original = m.get_gemma_config
     spec = TinyPi0Spec()

@@ -21,7 +21,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from train.eval.results import atomic_write_text, calvin_summary, calvin_table
+from sam3d.schemas.fileio import atomic_write
+from sam3d.train.eval.results import calvin_summary, calvin_table
 
 EP_LEN = 360
 NUM_SEQUENCES = 1000
@@ -171,7 +172,7 @@ def run(cfg: CalvinEvalConfig) -> dict[str, Any]:
     from calvin_env.envs.play_table_env import get_env
     from rich.progress import Progress
 
-    from train.eval.policy import load_policy
+    from sam3d.train.eval.policy import load_policy
 
     sequences, state_for, oracle, annotations = load_protocol()
     policy = CalvinRunner(*load_policy(cfg.policy, cfg.device, n_action_steps=cfg.replan))
@@ -189,7 +190,7 @@ def run(cfg: CalvinEvalConfig) -> dict[str, Any]:
         raise ValueError(
             f"{settings_file}: an evaluation with other settings is already in {cfg.out}; use another --out"
         )
-    atomic_write_text(settings_file, json.dumps(settings, indent=1) + "\n")
+    atomic_write(settings_file, json.dumps(settings, indent=1) + "\n")
     journal = cfg.out / "chains.jsonl"
     done: dict[int, int] = {}
     if journal.exists():
@@ -223,6 +224,6 @@ def run(cfg: CalvinEvalConfig) -> dict[str, Any]:
             "replan": cfg.replan,
         }
     }
-    atomic_write_text(cfg.out / "results.json", json.dumps(results, indent=1) + "\n")
-    atomic_write_text(cfg.out / "table.md", calvin_table(results, cfg.label, N_COMPARE))
+    atomic_write(cfg.out / "results.json", json.dumps(results, indent=1) + "\n")
+    atomic_write(cfg.out / "table.md", calvin_table(results, cfg.label, N_COMPARE))
     return results

@@ -89,15 +89,15 @@ def libero_cmd(
     50 fixed initial states x 10 tasks per suite, replan every 5 steps, 10 wait steps, 224 px input. Writes
     per-task success (results.json), the paper's Table 1 with our row beside it (table.md) and a few videos.
     """
-    from train.eval import libero_env as le
+    from sam3d.train.eval import libero_env as le
 
     if suite not in SUITE_CHOICES:
         raise _fail(f"--suite {suite!r}: choose one of {', '.join(SUITE_CHOICES)}", EXIT_BAD_INPUT)
     suites = tuple(le.SUITES.values()) if suite == "all" else (le.SUITES[suite],)
     try:
         le.prepare_libero()
-        from train.eval.libero import LiberoEvalConfig, run
-        from train.eval.policy import CheckpointError
+        from sam3d.train.eval.libero import LiberoEvalConfig, run
+        from sam3d.train.eval.policy import CheckpointError
 
         cfg = LiberoEvalConfig(
             policy=policy,
@@ -149,11 +149,11 @@ def calvin_cmd(
     1000 chains of 5 language subtasks in env D (CALVIN's own sequences), 360 steps per subtask, a chain
     stopping at its first failure; success at 1..5 and average length, over all chains and the first 500.
     """
-    from train.eval import calvin
+    from sam3d.train.eval import calvin
 
     try:
         calvin.require_calvin()
-        from train.eval.policy import CheckpointError
+        from sam3d.train.eval.policy import CheckpointError
 
         results = calvin.run(
             calvin.CalvinEvalConfig(
@@ -237,8 +237,8 @@ def probe_cmd(
     The whole VLA is frozen; only a 2-layer MLP is trained, with the alignment's masked normalised MSE, and
     its loss is reported on held-out episodes. Several --policy give a comparison table and plot.
     """
-    from train import probe
-    from train.eval.policy import CheckpointError
+    from sam3d.train import probe
+    from sam3d.train.eval.policy import CheckpointError
 
     named = []
     for i, item in enumerate(policy):

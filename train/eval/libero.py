@@ -18,8 +18,9 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from train.eval import libero_env as le
-from train.eval.results import EpisodeJournal, EpisodeResult, atomic_write_text, libero_table, summarise
+from sam3d.schemas.fileio import atomic_write
+from sam3d.train.eval import libero_env as le
+from sam3d.train.eval.results import EpisodeJournal, EpisodeResult, libero_table, summarise
 
 FULL_TRIALS = 50
 FULL_TASKS = 10
@@ -70,7 +71,7 @@ class LiberoEvalConfig:
 
 
 def _weights_digest(policy: Path) -> str | None:
-    from train.eval.policy import CheckpointError, checkpoint_dir
+    from sam3d.train.eval.policy import CheckpointError, checkpoint_dir
 
     try:
         f = checkpoint_dir(policy) / "model.safetensors"
@@ -88,7 +89,7 @@ def run(cfg: LiberoEvalConfig, policy: Policy | None = None) -> dict[str, Any]:
     results dict. `policy` defaults to the checkpoint `cfg.policy` loaded through lerobot."""
     le.prepare_libero()
     if policy is None:
-        from train.eval.policy import LerobotRunner, load_policy
+        from sam3d.train.eval.policy import LerobotRunner, load_policy
 
         policy = LerobotRunner(*load_policy(cfg.policy, cfg.device, n_action_steps=cfg.replan_steps))
     cfg.out.mkdir(parents=True, exist_ok=True)
@@ -114,8 +115,8 @@ def run(cfg: LiberoEvalConfig, policy: Policy | None = None) -> dict[str, Any]:
 
     def write_outputs() -> dict[str, Any]:
         results = summarise(journal.done.values(), table_tasks, settings)
-        atomic_write_text(cfg.out / "results.json", json.dumps(results, indent=1) + "\n")
-        atomic_write_text(cfg.out / "table.md", libero_table(results, cfg.label))
+        atomic_write(cfg.out / "results.json", json.dumps(results, indent=1) + "\n")
+        atomic_write(cfg.out / "table.md", libero_table(results, cfg.label))
         return results
 
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn

@@ -17,6 +17,8 @@ from typing import Any
 
 import numpy as np
 
+from sam3d.schemas.fileio import atomic_write, cache_root
+
 # openpi's `examples/libero/main.py` (and lerobot's names for the suites).
 SUITES: dict[str, str] = {
     "spatial": "libero_spatial",
@@ -77,7 +79,7 @@ def assets_dir() -> Path:
 
 
 def default_config_dir() -> Path:
-    return Path(os.environ.get("SAM3D_CACHE", Path.home() / ".cache" / "sam3d-vla")) / "libero"
+    return cache_root() / "libero"
 
 
 _PREPARED: Path | None = None
@@ -112,9 +114,7 @@ def prepare_libero(config_dir: str | Path | None = None, gl: str | None = None) 
     text = yaml.safe_dump(cfg, sort_keys=True)
     cfg_file = cfg_dir / "config.yaml"
     if not cfg_file.is_file() or cfg_file.read_text() != text:
-        tmp = cfg_file.with_name(f"config.yaml.{os.getpid()}.tmp")
-        tmp.write_text(text)
-        os.replace(tmp, cfg_file)
+        atomic_write(cfg_file, text)
     os.environ["LIBERO_CONFIG_PATH"] = str(cfg_dir)
     gl = gl or os.environ.get("MUJOCO_GL") or "egl"
     if gl not in ("egl", "osmesa", "glfw"):

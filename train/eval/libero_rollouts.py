@@ -8,7 +8,7 @@ effector position, axis-angle, two gripper joints); `action` (7: end-effector de
 +1 closed); the task's instruction as the task; fps 10, the published datasets' rate. Written by lerobot's own
 dataset writer. Used by `make reproduce-libero SMOKE=1` and the tests.
 
-    python -m train.eval.libero_rollouts OUT [--suite libero_spatial] [--tasks 0 1] [--episodes 2] [--steps 24]
+    python -m sam3d.train.eval.libero_rollouts OUT [--suite libero_spatial] [--tasks 0 1] [--episodes 2] [--steps 24]
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from train.eval import libero_env as le
+from sam3d.train.eval import libero_env as le
 
 STATE_NAMES = ["eef_x", "eef_y", "eef_z", "eef_ax", "eef_ay", "eef_az", "gripper_left", "gripper_right"]
 ACTION_NAMES = ["dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper"]

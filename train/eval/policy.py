@@ -15,29 +15,21 @@ from typing import Any
 
 import numpy as np
 
+from sam3d.device import resolve_device
+
 
 class CheckpointError(ValueError):
     """The checkpoint folder is missing, incomplete, or its weights do not match its config."""
 
 
 # Plugin policies that lerobot does not know by itself: importing the module registers the config type.
-PLUGIN_POLICIES = {"pi0_align": "train.policy.configuration_pi0_align"}
+PLUGIN_POLICIES = {"pi0_align": "sam3d.train.policy.configuration_pi0_align"}
 
 
 def _register_plugin(policy_type: str) -> None:
     module = PLUGIN_POLICIES.get(policy_type)
     if module is not None:
         importlib.import_module(module)
-
-
-def resolve_device(device: str) -> str:
-    import torch
-
-    if device == "auto":
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise CheckpointError(f"--device {device}: no CUDA GPU is visible")
-    return device
 
 
 def checkpoint_dir(path: str | Path) -> Path:
@@ -95,7 +87,7 @@ def _build_and_load(folder: Path, cfg):
     from lerobot.policies.factory import get_policy_class
 
     if cfg.type == "pi0_align":
-        from train.policy.modeling_pi0_align import PI0AlignPolicy, WeightsMismatchError
+        from sam3d.train.policy.modeling_pi0_align import PI0AlignPolicy, WeightsMismatchError
 
         try:
             return PI0AlignPolicy.from_pretrained(folder, config=cfg)
@@ -105,8 +97,8 @@ def _build_and_load(folder: Path, cfg):
         # Built at the recorded tiny sizes when the export left `tiny_pi0.json`; every weight must load.
         from lerobot.policies.pi0.modeling_pi0 import PI0Policy
 
-        from train.policy.modeling_pi0_align import WeightsMismatchError, load_weights
-        from train.tiny import tiny_pi0, tiny_spec_of
+        from sam3d.train.policy.modeling_pi0_align import WeightsMismatchError, load_weights
+        from sam3d.train.tiny import tiny_pi0, tiny_spec_of
 
         spec = tiny_spec_of(folder)
         with tiny_pi0(spec) if spec is not None else nullcontext():

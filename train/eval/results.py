@@ -14,6 +14,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from sam3d.schemas.fileio import atomic_write
+
 SUITE_ORDER = ["libero_spatial", "libero_object", "libero_goal", "libero_10"]
 SUITE_TITLES = {
     "libero_spatial": "Spatial",
@@ -69,16 +71,6 @@ class TaskSummary:
         return self.successes / self.trials if self.trials else 0.0
 
 
-def atomic_write_text(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "w") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
 class EpisodeJournal:
     """`episodes.jsonl`: one line per finished episode, headed by the run's settings. A rerun with the same
     settings skips what is done; other settings are refused (they would mix two protocols in one table)."""
@@ -101,9 +93,9 @@ class EpisodeJournal:
                 self.done[r.key()] = r
             if lines[-1]:
                 # Drop a cut-off last line so the next append starts on a fresh one.
-                atomic_write_text(path, "\n".join(lines[:-1]) + "\n")
+                atomic_write(path, "\n".join(lines[:-1]) + "\n")
         else:
-            atomic_write_text(path, json.dumps({"settings": settings}, sort_keys=True) + "\n")
+            atomic_write(path, json.dumps({"settings": settings}, sort_keys=True) + "\n")
 
     def append(self, r: EpisodeResult) -> None:
         with open(self.path, "a") as f:

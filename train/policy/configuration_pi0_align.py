@@ -25,7 +25,7 @@ from dataclasses import dataclass
 from lerobot.configs import PreTrainedConfig
 from lerobot.policies.pi0.configuration_pi0 import PI0Config
 
-from train.tiny import TinyPi0Spec
+from sam3d.train.tiny import TinyPi0Spec
 
 PALIGEMMA_TOKENIZER = "google/paligemma-3b-pt-224"
 

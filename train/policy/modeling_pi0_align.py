@@ -8,7 +8,7 @@ checkpointing (recomputation), and also at inference. It is therefore armed only
 `forward` and keeps the first capture. At inference nothing of this runs: `select_action` and
 `predict_action_chunk` are pi0's own, and the projector is ignored (and dropped by `sam3d export`).
 
-Batch keys (joined by `train.data.TargetJoin`; named `observation.*` so lerobot's preprocessor keeps them):
+Batch keys (joined by `sam3d.train.data.TargetJoin`; named `observation.*` so lerobot's preprocessor keeps them):
 `observation.align.mask` `B V L` bool, the target object's tokens per aligned camera (V = len(align_cameras),
 store order); `observation.align.tokens` `K D_T`, K = mask.sum(), in `mask.nonzero()` order. A batch
 without them trains the action loss alone. Cameras missing from the batch (lerobot pads them with -1 images
@@ -24,9 +24,9 @@ import torch
 from lerobot.policies.pi0.modeling_pi0 import PI0Policy
 from torch import Tensor, nn
 
-from train.losses import masked_normalized_mse
-from train.policy.configuration_pi0_align import PI0AlignConfig
-from train.tiny import tiny_pi0
+from sam3d.train.losses import masked_normalized_mse
+from sam3d.train.policy.configuration_pi0_align import PI0AlignConfig
+from sam3d.train.tiny import tiny_pi0
 
 ALIGN_MASK = "observation.align.mask"
 ALIGN_TOKENS = "observation.align.tokens"

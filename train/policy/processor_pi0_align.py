@@ -24,7 +24,7 @@ from lerobot.processor import (
     make_policy_processor_pipelines,
 )
 
-from train.policy.configuration_pi0_align import PI0AlignConfig
+from sam3d.train.policy.configuration_pi0_align import PI0AlignConfig
 
 
 def make_pi0_align_pre_post_processors(

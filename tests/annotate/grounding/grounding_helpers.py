@@ -7,7 +7,7 @@ import numpy as np
 
 def subtasks_for(episode_index: int, length: int, spans, targets, instruction: str = "test"):
     """`EpisodeSubtasks` over inclusive `spans` with the given target phrases."""
-    from schemas.records import EpisodeSubtasks, Subtask
+    from sam3d.schemas.records import EpisodeSubtasks, Subtask
 
     return EpisodeSubtasks(
         episode_index=episode_index,
@@ -27,9 +27,9 @@ def assert_valid_rows(result, episode, grid=None):
     a mask (decodable RLE of the frame's size, token mask from it) or an explicit no-target record."""
     import pyarrow as pa
 
-    from schemas import codec
-    from schemas.manifest import StudentGrid
-    from schemas.records import FRAME_ROWS_SCHEMA, FrameRow
+    from sam3d.schemas import codec
+    from sam3d.schemas.manifest import StudentGrid
+    from sam3d.schemas.records import FRAME_ROWS_SCHEMA, FrameRow
 
     grid = grid or StudentGrid()
     cams = list(episode.cameras)

@@ -9,10 +9,10 @@ from dataclasses import replace
 import numpy as np
 from grounding_helpers import assert_valid_rows, subtasks_for
 
-from annotate.grounding.step import GroundingConfig, GroundingStep, grounding_episode
-from annotate.grounding.token_mask import token_mask
-from annotate.sources import open_source
-from schemas import codec
+from sam3d.annotate.grounding.step import GroundingConfig, GroundingStep, grounding_episode
+from sam3d.annotate.grounding.token_mask import token_mask
+from sam3d.annotate.ingest import open_source
+from sam3d.schemas import codec
 
 FORCED = GroundingConfig(box_threshold=0.0, text_threshold=0.0, redetect_every=10)
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from annotate.grounding.instances import (
+from sam3d.annotate.grounding.instances import (
     Detection,
     best_match,
     box_iou,

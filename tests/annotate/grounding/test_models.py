@@ -11,15 +11,15 @@ import pytest
 import torch
 from safetensors.torch import load_file, save_file
 
-from annotate.grounding.instances import Detection
-from annotate.grounding.models import (
+from sam3d.annotate.grounding.instances import Detection
+from sam3d.annotate.grounding.models import (
     ModelLoadError,
     build_tiny,
     load_detector,
     load_segmenter,
-    resolve_dtype,
     resolve_model_folder,
 )
+from sam3d.device import DeviceError, resolve_dtype
 
 
 def _copy(src, tmp_path, name):
@@ -133,7 +133,7 @@ def test_yolo_world_is_optional_and_says_so(tmp_path):
         pytest.skip("ultralytics is installed; this checks the message when it is not")
     except ImportError:
         pass
-    from annotate.grounding.detect import YoloWorldDetector
+    from sam3d.annotate.grounding.detect import YoloWorldDetector
 
     with pytest.raises(ModelLoadError, match="optional package 'ultralytics' \\(AGPL-3.0\\)"):
         YoloWorldDetector.load(tmp_path / "yolov8s-worldv2.pt")
@@ -143,10 +143,10 @@ def test_device_and_dtype_options():
     assert resolve_dtype("auto", "cpu") == torch.float32
     assert resolve_dtype("auto", "cuda") == torch.bfloat16
     assert resolve_dtype("bfloat16", "cpu") == resolve_dtype("bf16", "cpu") == torch.bfloat16
-    with pytest.raises(ModelLoadError, match="dtype 'fp8'"):
+    with pytest.raises(DeviceError, match="dtype 'fp8'"):
         resolve_dtype("fp8", "cpu")
     if not torch.cuda.is_available():
-        with pytest.raises(ModelLoadError, match="no CUDA GPU"):
+        with pytest.raises(DeviceError, match="no CUDA GPU"):
             load_detector("unused/never-resolved", device="cuda")
 
 

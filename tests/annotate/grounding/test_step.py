@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 from grounding_helpers import assert_valid_rows, subtasks_for
 
-from annotate.grounding.instances import rank_instances
-from annotate.grounding.step import GroundingConfig, GroundingEpisode, GroundingStep
-from annotate.samples import make_episode
+from sam3d.annotate.grounding.instances import rank_instances
+from sam3d.annotate.grounding.step import GroundingConfig, GroundingEpisode, GroundingStep
+from sam3d.demo.sample import make_episode
 
 FRONT = "observation.images.front"
 FORCED = GroundingConfig(box_threshold=0.0, text_threshold=0.0, redetect_every=25)

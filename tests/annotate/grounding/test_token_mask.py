@@ -14,8 +14,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from lerobot.policies.common.vla_utils import resize_with_pad_torch
 
-from annotate.grounding.token_mask import token_cells, token_mask
-from schemas.manifest import StudentGrid, TokenMaskRule
+from sam3d.annotate.grounding.token_mask import token_cells, token_mask
+from sam3d.schemas.manifest import StudentGrid, TokenMaskRule
 
 GRID = StudentGrid()
 
@@ -157,7 +157,7 @@ def test_no_target_and_shape_checks():
 def test_rule_properties(h, w, seed, tau):
     """Area conservation (the covered cell area adds up to the mask's area on the canvas), coverage never
     above the cell's image content, and monotonicity in tau and in the mask."""
-    from schemas.grid import cell_coverage
+    from sam3d.schemas.grid import cell_coverage
 
     rng = np.random.default_rng(seed)
     mask = rng.random((h, w)) < rng.uniform(0.05, 0.9)

@@ -16,9 +16,9 @@ def tiny_models_home(tmp_path_factory) -> Path:
     no test (and no killed child process) pays for or races on the build."""
     home = tmp_path_factory.mktemp("sam3d_cache")
     os.environ["SAM3D_CACHE"] = str(home)
-    from annotate.grounding.models import build_tiny
-    from annotate.pipeline.build import ensure_tiny_teacher
-    from annotate.pipeline.config import default_models_dir
+    from sam3d.annotate.grounding.models import build_tiny
+    from sam3d.annotate.pipeline.build import ensure_tiny_teacher
+    from sam3d.annotate.pipeline.config import default_models_dir
 
     build_tiny(default_models_dir())
     ensure_tiny_teacher(default_models_dir())
@@ -28,7 +28,7 @@ def tiny_models_home(tmp_path_factory) -> Path:
 @pytest.fixture(scope="session")
 def small_episodes():
     """Three short episodes, one 48x64 camera; episode 2 has two subtasks (two pick-and-places)."""
-    from annotate.samples import make_episode
+    from sam3d.demo.sample import make_episode
 
     cams = {"observation.images.front": (48, 64)}
     return [make_episode(seed=i, n_frames=8, cameras=cams) for i in range(3)]
@@ -36,7 +36,7 @@ def small_episodes():
 
 @pytest.fixture(scope="session")
 def small_dataset(tmp_path_factory, small_episodes) -> Path:
-    from annotate.samples import write_lerobot_dataset
+    from sam3d.demo.sample import write_lerobot_dataset
 
     root = tmp_path_factory.mktemp("small") / "ds"
     write_lerobot_dataset(root, small_episodes)
@@ -46,14 +46,14 @@ def small_dataset(tmp_path_factory, small_episodes) -> Path:
 @pytest.fixture(scope="session")
 def two_camera_episodes():
     """Four 6-frame episodes with two cameras (a non-square 96x128 front and a square 96x96 wrist camera)."""
-    from annotate.samples import make_episode
+    from sam3d.demo.sample import make_episode
 
     return [make_episode(seed=i, n_frames=6) for i in range(4)]
 
 
 @pytest.fixture(scope="session")
 def two_camera_dataset(tmp_path_factory, two_camera_episodes) -> Path:
-    from annotate.samples import write_lerobot_dataset
+    from sam3d.demo.sample import write_lerobot_dataset
 
     root = tmp_path_factory.mktemp("twocam") / "ds"
     write_lerobot_dataset(root, two_camera_episodes)
@@ -64,7 +64,7 @@ def two_camera_dataset(tmp_path_factory, two_camera_episodes) -> Path:
 def gt_store(tmp_path_factory, two_camera_dataset, two_camera_episodes) -> Path:
     """A store over `two_camera_dataset` whose masks are the fixture's ground truth (every 4th frame
     recorded as 'no target'): what inspect's drawings are checked against."""
-    from annotate.samples import write_sample_store
+    from fixtures.store import write_sample_store
 
     root = tmp_path_factory.mktemp("gt") / "store"
     write_sample_store(root, two_camera_dataset, two_camera_episodes, dim=32, drop_target_every=4)

@@ -11,14 +11,14 @@ def annotate(*args: str) -> tuple[int, str]:
     """`sam3d annotate ARGS` through the real CLI in-process: (exit code, stdout+stderr)."""
     from typer.testing import CliRunner
 
-    from sam3d_cli import app
+    from sam3d.cli import app
 
     res = CliRunner().invoke(app, ["annotate", *args, "--no-progress"], catch_exceptions=False)
     return res.exit_code, res.output
 
 
 def verify_code(store: Path) -> int:
-    from schemas.verify import verify_store
+    from sam3d.schemas.verify import verify_store
 
     return verify_store(store).exit_code
 

@@ -22,7 +22,7 @@ SUMMARY_KEYS = {
 
 
 def test_store_and_summary(reference_store, small_episodes):
-    from schemas.store import StoreReader
+    from sam3d.schemas.store import StoreReader
 
     assert verify_code(reference_store) == 0
     s = json.loads((reference_store / "annotate_summary.json").read_text())
@@ -156,8 +156,8 @@ def test_dry_run_writes_nothing_and_bounds_the_real_calls(tmp_path, small_datase
     assert not out.exists()
     assert "dry run: 3 episodes, 24 frames, 24 camera-frames" in output
     assert "GPU-hours on one A100" in output and "store on disk" in output
-    from annotate.pipeline.config import AnnotateConfig
-    from annotate.pipeline.run import run
+    from sam3d.annotate.pipeline.config import AnnotateConfig
+    from sam3d.annotate.pipeline.run import run
 
     est = run(
         AnnotateConfig(dataset=str(small_dataset), out=out, preset="tiny", dry_run=True), echo=lambda *a: None

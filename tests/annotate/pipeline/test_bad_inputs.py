@@ -177,8 +177,8 @@ def test_default_preset_needs_a_teacher(tmp_path, small_dataset):
 
 @pytest.fixture(scope="module")
 def tiny_bag(tmp_path_factory) -> Path:
-    from annotate.samples import make_episode
-    from annotate.samples_bags import write_ros1_bag
+    from fixtures.bags import write_ros1_bag
+    from sam3d.demo.sample import make_episode
 
     bag = tmp_path_factory.mktemp("bag") / "run.bag"
     write_ros1_bag(

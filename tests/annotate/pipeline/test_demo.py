@@ -16,7 +16,7 @@ def test_demo_runs_and_says_where_the_outputs_are(tmp_path):
         [
             sys.executable,
             "-m",
-            "annotate.demo",
+            "sam3d.demo",
             "--out",
             str(out),
             "--episodes",

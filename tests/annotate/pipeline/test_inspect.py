@@ -8,12 +8,12 @@ import json
 import numpy as np
 from typer.testing import CliRunner
 
-from schemas import codec
+from sam3d.schemas import codec
 
 
 def _row(episode, cam: str, t: int, grid, with_tokens: bool = True) -> dict:
-    from schemas import grid as gridlib
-    from schemas.manifest import TokenMaskRule
+    from sam3d.schemas import grid as gridlib
+    from sam3d.schemas.manifest import TokenMaskRule
 
     mask = episode.masks[cam][episode.target_of_frame(t)][t]
     tm = (
@@ -34,8 +34,8 @@ def _row(episode, cam: str, t: int, grid, with_tokens: bool = True) -> dict:
 
 
 def test_mask_overlay_sits_on_the_ground_truth_object(two_camera_episodes):
-    from annotate.inspect import draw_frame
-    from schemas.manifest import StudentGrid
+    from sam3d.annotate.report import draw_frame
+    from sam3d.schemas.manifest import StudentGrid
 
     grid = StudentGrid()
     ep = two_camera_episodes[2]
@@ -54,9 +54,9 @@ def test_mask_overlay_sits_on_the_ground_truth_object(two_camera_episodes):
 
 
 def test_token_cells_drawn_over_the_masked_cells(two_camera_episodes):
-    from annotate.inspect import _grid_rects
-    from schemas import grid as gridlib
-    from schemas.manifest import StudentGrid
+    from sam3d.annotate.report import _grid_rects
+    from sam3d.schemas import grid as gridlib
+    from sam3d.schemas.manifest import StudentGrid
 
     grid = StudentGrid()
     ep = two_camera_episodes[0]
@@ -83,7 +83,7 @@ def test_token_cells_drawn_over_the_masked_cells(two_camera_episodes):
 def test_report_worst_first_pngs_and_videos(tmp_path, gt_store, two_camera_episodes):
     import av
 
-    from sam3d_cli import app
+    from sam3d.cli import app
 
     out = tmp_path / "inspect"
     res = CliRunner().invoke(
@@ -109,7 +109,7 @@ def test_report_worst_first_pngs_and_videos(tmp_path, gt_store, two_camera_episo
 
 
 def test_inspect_bad_input(tmp_path, gt_store):
-    from sam3d_cli import app
+    from sam3d.cli import app
 
     res = CliRunner().invoke(app, ["inspect", str(gt_store), "--episode", "99", "--out", str(tmp_path / "i")])
     assert res.exit_code == 2 and "episode 99 is not in the store" in res.output

@@ -23,10 +23,10 @@ PRELOAD = [
     "torch",
     "transformers",
     "lerobot.datasets.lerobot_dataset",
-    "annotate.pipeline.run",
-    "annotate.pipeline.build",
-    "annotate.grounding.step",
-    "annotate.teacher.teacher",
+    "sam3d.annotate.pipeline.run",
+    "sam3d.annotate.pipeline.build",
+    "sam3d.annotate.grounding.step",
+    "sam3d.annotate.teacher.teacher",
     "pipeline_helpers",
 ]
 
@@ -36,8 +36,8 @@ def annotate_child(dataset: str, out: str) -> None:
     devnull = os.open(os.devnull, os.O_WRONLY)
     os.dup2(devnull, 1)
     os.dup2(devnull, 2)
-    from annotate.pipeline.config import AnnotateConfig
-    from annotate.pipeline.run import run
+    from sam3d.annotate.pipeline.config import AnnotateConfig
+    from sam3d.annotate.pipeline.run import run
 
     summary = run(
         AnnotateConfig(dataset=dataset, out=Path(out), preset="tiny", progress=False), echo=lambda *a: None

@@ -25,8 +25,8 @@ def local_ray():
 def test_ray_actor_pool_matches_the_local_run(tmp_path, small_dataset, reference_store, local_ray):
     from safetensors.numpy import load_file
 
-    from annotate.pipeline.config import AnnotateConfig
-    from annotate.pipeline.run import run
+    from sam3d.annotate.pipeline.config import AnnotateConfig
+    from sam3d.annotate.pipeline.run import run
 
     out = tmp_path / "store"
     cfg = AnnotateConfig(
@@ -59,9 +59,9 @@ def test_ray_actor_pool_matches_the_local_run(tmp_path, small_dataset, reference
 def test_an_actors_error_reaches_the_cli_as_itself(tmp_path, small_dataset, local_ray):
     import shutil
 
-    from annotate.pipeline.config import AnnotateConfig
-    from annotate.pipeline.run import run
-    from annotate.sources.base import IngestError
+    from sam3d.annotate.ingest.base import IngestError
+    from sam3d.annotate.pipeline.config import AnnotateConfig
+    from sam3d.annotate.pipeline.run import run
 
     ds = tmp_path / "ds"
     shutil.copytree(small_dataset, ds)

@@ -8,8 +8,8 @@ import json
 import pytest
 from pipeline_helpers import annotate, copy_store, diff_stores, verify_code
 
-from annotate.pipeline import journal
-from annotate.pipeline.plan import EpisodeRange, PlanError, Shard
+from sam3d.annotate.pipeline import journal
+from sam3d.annotate.pipeline.plan import EpisodeRange, PlanError, Shard
 
 
 def test_episode_range_and_shard():
@@ -69,8 +69,8 @@ def test_overwrite_keeps_the_step_cache(tmp_path, small_dataset, reference_store
 
 
 def test_bag_is_converted_once_and_annotated(tmp_path):
-    from annotate.samples import make_episode
-    from annotate.samples_bags import camera_topic, write_ros1_bag
+    from fixtures.bags import camera_topic, write_ros1_bag
+    from sam3d.demo.sample import make_episode
 
     cam = "observation.images.front"
     eps = [make_episode(seed=i, n_frames=5, cameras={cam: (32, 40)}) for i in range(2)]

@@ -158,7 +158,7 @@ def tiny_lms(tmp_path_factory) -> TinyLMs:
     from tokenizers import Tokenizer, decoders, models, pre_tokenizers, trainers
     from transformers import LlamaConfig, LlamaForCausalLM, PreTrainedTokenizerFast
 
-    from annotate.subtasks.prompt import load_prompt
+    from sam3d.annotate.subtasks.prompt import load_prompt
 
     prompt = load_prompt()
     bpe = Tokenizer(models.BPE())

@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from sam3d_cli import app
+from sam3d.cli import app
 
 ROOT = Path(__file__).resolve().parents[3]
 runner = CliRunner()
@@ -147,7 +147,7 @@ def test_bad_input_is_a_clear_error_with_exit_2(args, message):
 def test_dataset_mode_writes_store_records_and_language(lerobot_dataset_root, tmp_path):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from schemas.records import EpisodeSubtasks
+    from sam3d.schemas.records import EpisodeSubtasks
 
     ds_root = tmp_path / "ds"
     shutil.copytree(lerobot_dataset_root, ds_root)

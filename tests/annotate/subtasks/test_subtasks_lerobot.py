@@ -7,13 +7,13 @@ import shutil
 
 import pytest
 
-from annotate.subtasks.lerobot_language import (
+from sam3d.annotate.subtasks.lerobot_language import (
     LanguageWriteError,
     read_lerobot_episodes,
     read_lerobot_subtask_spans,
     write_lerobot_language,
 )
-from annotate.subtasks.step import SubtaskStep
+from sam3d.annotate.subtasks.step import SubtaskStep
 
 
 @pytest.fixture
@@ -123,9 +123,9 @@ def test_bad_inputs_are_clear_and_write_nothing(dataset, tmp_path):
 
 
 def test_ingest_source_sees_the_written_subtasks_as_spans(dataset):
-    """The annotate pipeline reads episodes through `annotate.sources`: after --write-lerobot-language its
+    """The annotate pipeline reads episodes through `sam3d.annotate.ingest`: after --write-lerobot-language its
     episodes carry the subtasks as dataset spans, and the step reuses them."""
-    from annotate.sources import open_source
+    from sam3d.annotate.ingest import open_source
 
     step = SubtaskStep()
     records = {r.episode_index: r for r in (step.run(i) for i in read_lerobot_episodes(dataset))}

@@ -7,8 +7,8 @@ import pickle
 
 import pytest
 
-from annotate.subtasks.backends import BackendError, LocalCausalLMBackend, load_local_causal_lm
-from annotate.subtasks.decompose import DecompositionError, LLMDecomposer, SubtaskCache
+from sam3d.annotate.subtasks.backends import BackendError, LocalCausalLMBackend, load_local_causal_lm
+from sam3d.annotate.subtasks.decompose import DecompositionError, LLMDecomposer, SubtaskCache
 
 
 def test_trained_tiny_model_answers_through_the_chat_template(tiny_lms, tmp_path):

@@ -9,8 +9,8 @@ import time
 
 import pytest
 
-from annotate.subtasks.backends import BackendError, OpenAIChatBackend, parse_retry_after
-from annotate.subtasks.decompose import DecompositionError, LLMDecomposer, SubtaskCache
+from sam3d.annotate.subtasks.backends import BackendError, OpenAIChatBackend, parse_retry_after
+from sam3d.annotate.subtasks.decompose import DecompositionError, LLMDecomposer, SubtaskCache
 
 INSTRUCTION = "turn on the stove and put the moka pot on it"
 EXPECTED = [("stove", None), ("moka pot", "stove")]
@@ -169,8 +169,8 @@ def test_no_key_env_sends_no_authorization(chat_server, monkeypatch):
 def test_cache_one_call_per_instruction(chat_server, tmp_path):
     """1693 episodes over 40 instructions make 40 calls: here 12 episodes over 3 instructions make 3, and a
     second run with the same cache makes none; another model or prompt version asks again."""
-    from annotate.subtasks.prompt import Prompt, load_prompt
-    from annotate.subtasks.step import EpisodeInput, SubtaskStep
+    from sam3d.annotate.subtasks.prompt import Prompt, load_prompt
+    from sam3d.annotate.subtasks.step import EpisodeInput, SubtaskStep
 
     # The server always answers the stove/moka pot decomposition: instructions that name those objects.
     instructions = [

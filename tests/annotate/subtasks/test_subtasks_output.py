@@ -6,8 +6,8 @@ import json
 
 import pytest
 
-from annotate.subtasks.output import SubtaskOutputError, parse_subtasks, subtasks_json_schema
-from annotate.subtasks.prompt import load_prompt
+from sam3d.annotate.subtasks.output import SubtaskOutputError, parse_subtasks, subtasks_json_schema
+from sam3d.annotate.subtasks.prompt import load_prompt
 
 
 def _answer(*subtasks) -> str:

@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from annotate.subtasks.decompose import DecompositionError, RuleDecomposer
-from annotate.subtasks.rules import RuleParseError, clean_phrase, decompose_rules
+from sam3d.annotate.subtasks.decompose import DecompositionError, RuleDecomposer
+from sam3d.annotate.subtasks.rules import RuleParseError, clean_phrase, decompose_rules
 
 DATA = Path(__file__).parent / "data"
 
@@ -75,7 +75,7 @@ def test_libero_long_subtask_texts_resolve_pronouns():
 
 
 def test_synthetic_sample_tasks():
-    from annotate.samples import TASKS
+    from sam3d.demo.sample import TASKS
 
     for instruction, pairs in TASKS:
         assert [(s.target, s.destination) for s in decompose_rules(instruction)] == [tuple(p) for p in pairs]

@@ -5,9 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from annotate.samples import TASKS, make_episode
-from annotate.subtasks.step import EpisodeInput, SubtaskStep
-from annotate.subtasks.temporal import (
+from sam3d.annotate.subtasks.step import EpisodeInput, SubtaskStep
+from sam3d.annotate.subtasks.temporal import (
     AssignmentConfig,
     assign_frames,
     detect_gripper_events,
@@ -17,6 +16,7 @@ from annotate.subtasks.temporal import (
     spans_from_cycles,
     tile_spans,
 )
+from sam3d.demo.sample import TASKS, make_episode
 
 TWO_SUBTASK_TASK = next(i for i, (_, pairs) in enumerate(TASKS) if len(pairs) == 2)
 
@@ -158,7 +158,7 @@ def test_single_subtask_and_dataset_spans():
 
 def test_dataset_spans_with_texts_take_precedence():
     """A LeRobot 0.6 / CALVIN-style episode with its own labelled spans: each span's text is decomposed."""
-    from annotate.subtasks.lerobot_language import LanguageSpan
+    from sam3d.annotate.subtasks.lerobot_language import LanguageSpan
 
     spans = (LanguageSpan(0, 11, "open the drawer"), LanguageSpan(12, 29, "put the cup in the drawer"))
     rec = SubtaskStep().run(EpisodeInput(3, "tidy up", None, None, 30, spans=spans))
@@ -200,7 +200,7 @@ def test_helpers():
 def test_step_pickles_and_memoises_per_instruction():
     import pickle
 
-    from annotate.subtasks.decompose import RuleDecomposer, decompose_many
+    from sam3d.annotate.subtasks.decompose import RuleDecomposer, decompose_many
 
     calls = []
 

@@ -9,7 +9,7 @@ import pytest
 
 @pytest.fixture(scope="session")
 def tiny_teacher_dir(tmp_path_factory):
-    from annotate.teacher import write_random_teacher
+    from sam3d.annotate.teacher import write_random_teacher
 
     return write_random_teacher(tmp_path_factory.mktemp("teacher") / "tiny", "tiny", seed=0)
 
@@ -18,7 +18,7 @@ def tiny_teacher_dir(tmp_path_factory):
 def tiny_teacher(tiny_teacher_dir):
     import torch
 
-    from annotate.teacher import load_teacher
+    from sam3d.annotate.teacher import load_teacher
 
     torch.manual_seed(0)
     return load_teacher(tiny_teacher_dir)
@@ -28,7 +28,7 @@ def tiny_teacher(tiny_teacher_dir):
 def scene():
     """A short synthetic episode with a non-square (96x128) and a square (96x96) camera, and a third
     square camera at 256x256 (LIBERO's size), with ground-truth target masks."""
-    from annotate.samples import make_episode
+    from sam3d.demo.sample import make_episode
 
     cams = {
         "observation.images.front": (96, 128),
@@ -40,8 +40,8 @@ def scene():
 
 def scene_batch(ep, cameras=None, frames=None):
     """(frames, pixel masks, token masks `B L`, camera of each) over the episode's (frame, camera) pairs."""
-    from schemas.grid import token_mask
-    from schemas.manifest import StudentGrid, TokenMaskRule
+    from sam3d.schemas.grid import token_mask
+    from sam3d.schemas.manifest import StudentGrid, TokenMaskRule
 
     grid, rule = StudentGrid(), TokenMaskRule()
     cams = cameras or list(ep.frames)

@@ -10,7 +10,7 @@ import typer
 from safetensors.torch import load_file, save_file
 from typer.testing import CliRunner
 
-from sam3d_cli import app
+from sam3d.cli import app
 
 runner = CliRunner()
 
@@ -18,7 +18,7 @@ runner = CliRunner()
 def test_teacher_is_a_group_on_the_root_cli_and_every_option_has_help():
     out = runner.invoke(app, ["--help"])
     assert out.exit_code == 0 and "teacher" in out.output
-    from annotate.teacher.cli import app as teacher_app
+    from sam3d.annotate.teacher.cli import app as teacher_app
 
     group = typer.main.get_command(teacher_app)
     assert isinstance(group, typer.core.TyperGroup) and set(group.commands) == {"convert", "init", "info"}
@@ -51,7 +51,7 @@ def test_init_info_and_refusals(tmp_path):
 
 def _sam3d_ckpt(tmp_path, teacher_dir, drop=None):
     """A SAM 3D-layout Lightning pickle made from a teacher folder's tensors."""
-    from annotate.teacher.weights import SAM3D_PREFIX as P
+    from sam3d.annotate.teacher.weights import SAM3D_PREFIX as P
 
     sd = load_file(str(teacher_dir / "teacher.safetensors"))
     b = P + "module_list.0.backbone."

@@ -10,10 +10,10 @@ import torch.nn.functional as F
 import torchvision.transforms as T
 import torchvision.transforms.functional as TF
 
-from annotate.teacher.geometry import axis_matrix, crop_window, full_window, resampling
-from annotate.teacher.teacher import IMAGENET_MEAN, IMAGENET_STD, resample_to_student
-from schemas.grid import Letterbox, valid_cells
-from schemas.manifest import StudentGrid
+from sam3d.annotate.teacher.geometry import axis_matrix, crop_window, full_window, resampling
+from sam3d.annotate.teacher.teacher import IMAGENET_MEAN, IMAGENET_STD, resample_to_student
+from sam3d.schemas.grid import Letterbox, valid_cells
+from sam3d.schemas.manifest import StudentGrid
 
 G = 37
 GRID = StudentGrid()
@@ -151,7 +151,7 @@ def test_crop_mode_tokens_warp_back_to_frame_coordinates(rect):
     np.testing.assert_allclose(got_x[c], np.clip(sx[c], kx.min(), kx.max()), atol=1e-3)
     # Every object cell of a mask well inside the frame is covered by its 1.2x box.
     if rect == (30, 50, 60, 90):
-        from schemas.grid import token_mask
-        from schemas.manifest import TokenMaskRule
+        from sam3d.schemas.grid import token_mask
+        from sam3d.schemas.manifest import TokenMaskRule
 
         assert not (token_mask(mask, GRID, TokenMaskRule()) & ~plan.valid).any()

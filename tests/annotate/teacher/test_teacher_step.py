@@ -6,13 +6,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from annotate.teacher import TargetConfig, TeacherInputError, TeacherStep
-from schemas import codec
-from schemas.grid import token_mask
-from schemas.manifest import Manifest, SourceRef, StudentGrid, TokenMaskRule
-from schemas.records import EpisodeSubtasks, Subtask
-from schemas.store import StoreReader, StoreWriter
-from schemas.verify import verify_store
+from sam3d.annotate.teacher import TargetConfig, TeacherInputError, TeacherStep
+from sam3d.schemas import codec
+from sam3d.schemas.grid import token_mask
+from sam3d.schemas.manifest import Manifest, SourceRef, StudentGrid, TokenMaskRule
+from sam3d.schemas.records import EpisodeSubtasks, Subtask
+from sam3d.schemas.store import StoreReader, StoreWriter
+from sam3d.schemas.verify import verify_store
 
 GRID, RULE = StudentGrid(), TokenMaskRule()
 
@@ -33,7 +33,7 @@ class Recording:
 
 @pytest.fixture(scope="module")
 def episode_and_truth(lerobot_dataset_root, synthetic_episodes):
-    from annotate.sources import open_source
+    from sam3d.annotate.ingest import open_source
 
     ep = next(iter(open_source(lerobot_dataset_root).episodes()))
     gt = synthetic_episodes[ep.episode_index]

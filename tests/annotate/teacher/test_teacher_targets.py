@@ -8,13 +8,19 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from annotate.teacher import TargetConfig, TeacherError, TeacherInputError, load_teacher, write_random_teacher
-from annotate.teacher.geometry import Window, crop_window, full_window
-from schemas.grid import Letterbox
-from schemas.manifest import Manifest, SourceRef, StudentGrid, TokenPackSpec
-from schemas.records import EpisodeSubtasks, Subtask
-from schemas.store import StoreError, StoreReader, StoreWriter
-from train.losses import masked_normalized_mse
+from sam3d.annotate.teacher import (
+    TargetConfig,
+    TeacherError,
+    TeacherInputError,
+    load_teacher,
+    write_random_teacher,
+)
+from sam3d.annotate.teacher.geometry import Window, crop_window, full_window
+from sam3d.schemas.grid import Letterbox
+from sam3d.schemas.manifest import Manifest, SourceRef, StudentGrid, TokenPackSpec
+from sam3d.schemas.records import EpisodeSubtasks, Subtask
+from sam3d.schemas.store import StoreError, StoreReader, StoreWriter
+from sam3d.train.losses import masked_normalized_mse
 
 G = 37
 GRID = StudentGrid()
@@ -69,7 +75,7 @@ def _store(root, ep, cams, targets, dtype):
         assignment="single",
         subtasks=[Subtask(text="t", target="t", start_frame=0, end_frame=ep.length - 1)],
     )
-    from schemas import codec
+    from sam3d.schemas import codec
 
     rows = []
     for i, tm in enumerate(targets["out"].token_mask):
@@ -235,7 +241,7 @@ def test_bad_inputs_are_named(tiny_teacher, scene, batch_of):
 
 
 def test_spec_describes_the_teacher(tiny_teacher, tiny_teacher_dir):
-    from annotate.teacher.weights import sha256_file
+    from sam3d.schemas.fileio import sha256_file
 
     spec = tiny_teacher.spec(TargetConfig(input_mode="crop", antialias=True))
     assert (spec.dim, spec.patch_grid, spec.block, spec.input_size) == (64, 37, 2, 518)
@@ -262,7 +268,7 @@ def test_writer_refuses_int8_that_moves_the_loss(tmp_path, tiny_teacher, scene, 
     _store(tmp_path / "fp16", scene, st["cams"], st, "float16")
     # The teacher's own targets pass, and the pack records the measured error.
     reader = _store(tmp_path / "ok", scene, st["cams"], scene_targets, "int8")
-    from schemas.store import pack_metadata
+    from sam3d.schemas.store import pack_metadata
 
     meta = pack_metadata(reader.root / "tokens/chunk-000/episode_000000.safetensors")
     assert float(meta["int8_loss_error"]) <= 1e-3

@@ -12,9 +12,9 @@ import torch
 import torch.nn.functional as F
 from safetensors.torch import load_file, save_file
 
-from annotate.teacher import PRESETS, TeacherError, TeacherModel, convert_checkpoint, load_teacher
-from annotate.teacher.arch import ProjectionArch, ViTArch, build_backbone, llama_hidden_dim
-from annotate.teacher.weights import SAM3D_PREFIX, write_random_teacher
+from sam3d.annotate.teacher import PRESETS, TeacherError, TeacherModel, convert_checkpoint, load_teacher
+from sam3d.annotate.teacher.arch import ProjectionArch, ViTArch, build_backbone, llama_hidden_dim
+from sam3d.annotate.teacher.weights import SAM3D_PREFIX, write_random_teacher
 
 P = SAM3D_PREFIX
 ARCH = PRESETS["tiny"]
@@ -322,7 +322,7 @@ def test_public_dinov2_weights_work_through_the_same_interface(tmp_path):
         )
         assert torch.equal(folder.encode(x), expect) and folder.info.source["kind"] == "dinov2"
     with pytest.raises(TeacherError, match="no SAM 3D projection"):
-        from annotate.teacher import TargetConfig
+        from sam3d.annotate.teacher import TargetConfig
 
         hub.group(TargetConfig(projection=True))
 

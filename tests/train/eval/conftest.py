@@ -1,5 +1,5 @@
 """Fixtures of the evaluation tests: a LIBERO-format dataset rolled out in LIBERO's real simulator, a feature
-store over it, and a tiny pi0_align trained on it by the project's own training loop (`train.loop.run`), so
+store over it, and a tiny pi0_align trained on it by the project's own training loop (`sam3d.train.loop.run`), so
 the LIBERO evaluation runs a real checkpoint in the real simulator. Made once per session."""
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ ROLLOUT_STEPS = 6
 
 
 def _require_libero():
-    from train.eval import libero_env as le
+    from sam3d.train.eval import libero_env as le
 
     try:
         le.prepare_libero()
@@ -27,7 +27,7 @@ def _require_libero():
 def libero_rollouts(tmp_path_factory) -> Path:
     """One episode of `ROLLOUT_STEPS` frames of libero_spatial task 0 from its fixed initial state 0, scripted."""
     _require_libero()
-    from train.eval.libero_rollouts import write_rollout_dataset
+    from sam3d.train.eval.libero_rollouts import write_rollout_dataset
 
     root = tmp_path_factory.mktemp("libero") / "rollouts"
     write_rollout_dataset(
@@ -42,7 +42,8 @@ def libero_store(tmp_path_factory, libero_rollouts) -> Path:
     the 'target object' is a fixed box in the middle of each camera, the targets the sample colour teacher."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from annotate.samples import SyntheticEpisode, write_sample_store
+    from fixtures.store import write_sample_store
+    from sam3d.demo.sample import SyntheticEpisode
 
     ds = LeRobotDataset("sam3d/libero-rollouts", root=libero_rollouts, video_backend="pyav")
     cams = list(ds.meta.camera_keys)
@@ -77,8 +78,8 @@ def libero_store(tmp_path_factory, libero_rollouts) -> Path:
 @pytest.fixture(scope="session")
 def tiny_libero_policy(tmp_path_factory, libero_store) -> Path:
     """A tiny pi0_align trained for 2 steps on the LIBERO rollouts (`sam3d train --preset tiny`'s config)."""
-    from train.loop import run
-    from train.presets import preset
+    from sam3d.train.loop import run
+    from sam3d.train.presets import preset
 
     out = tmp_path_factory.mktemp("libero_run") / "run"
     run(preset("tiny", cache=str(libero_store), out=str(out), steps=2))
@@ -113,8 +114,8 @@ class SpyRunner:
 def libero_eval_run(tmp_path_factory, tiny_libero_policy):
     """`sam3d eval libero`'s `run` on libero_spatial task 0, 1 trial of 7 policy steps, with the tiny policy
     loaded from its checkpoint: (config, results, spy)."""
-    from train.eval.libero import LiberoEvalConfig, run
-    from train.eval.policy import LerobotRunner, load_policy
+    from sam3d.train.eval.libero import LiberoEvalConfig, run
+    from sam3d.train.eval.policy import LerobotRunner, load_policy
 
     out = tmp_path_factory.mktemp("libero_eval") / "eval"
     cfg = LiberoEvalConfig(

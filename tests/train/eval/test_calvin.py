@@ -8,15 +8,15 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from train.eval import calvin
-from train.eval.results import calvin_summary, calvin_table
+from sam3d.train.eval import calvin
+from sam3d.train.eval.results import calvin_summary, calvin_table
 
 CALVIN_INSTALLED = all(importlib.util.find_spec(m) for m in ("calvin_env", "calvin_agent"))
 
 
 @pytest.mark.skipif(CALVIN_INSTALLED, reason="calvin_env is installed here: the error path cannot be reached")
 def test_eval_calvin_without_calvin_env_says_how_to_install_and_exits_4(tmp_path):
-    from sam3d_cli import app
+    from sam3d.cli import app
 
     r = CliRunner().invoke(
         app,

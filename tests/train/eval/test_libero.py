@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from train.eval.results import EpisodeJournal, EpisodeResult, libero_table, summarise
+from sam3d.train.eval.results import EpisodeJournal, EpisodeResult, libero_table, summarise
 
 LIBERO_SUITE, LIBERO_TASK, ROLLOUT_STEPS = "libero_spatial", 0, 6  # as the fixtures in conftest.py
 
@@ -19,7 +19,7 @@ def test_rollout_dataset_has_the_libero_layout(libero_rollouts, libero_eval_run)
     task's real instruction, 10 fps, images in the datasets' (rotated) orientation."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from train.eval import libero_env as le
+    from sam3d.train.eval import libero_env as le
 
     ds = LeRobotDataset("x", root=libero_rollouts, video_backend="pyav")
     assert ds.meta.fps == 10 and ds.meta.total_episodes == 1 and ds.meta.total_frames == ROLLOUT_STEPS
@@ -48,7 +48,7 @@ def test_eval_runs_a_real_libero_task_and_writes_json_table_video(libero_eval_ru
     the Table-1 markdown and a video; a rerun resumes from the journal without rolling out again."""
     import av
 
-    from train.eval.libero import run
+    from sam3d.train.eval.libero import run
 
     cfg, results, spy = libero_eval_run
     out = cfg.out
@@ -81,8 +81,8 @@ def test_lerobot_runner_feeds_the_policy_what_it_was_trained_on(libero_eval_run)
     the datasets' orientation; one predicted chunk serves 5 steps (openpi's replanning)."""
     from lerobot.envs.utils import preprocess_observation
 
-    from train.eval import libero_env as le
-    from train.eval.policy import _batched
+    from sam3d.train.eval import libero_env as le
+    from sam3d.train.eval.policy import _batched
 
     _, _, spy = libero_eval_run
     obs = spy.observations[0]
@@ -134,7 +134,7 @@ def test_table_has_table1_layout_and_average_over_all_four_suites():
 
 
 def test_cli_bad_suite_and_missing_checkpoint_are_clear_errors(tmp_path):
-    from sam3d_cli import app
+    from sam3d.cli import app
 
     runner = CliRunner()
     r = runner.invoke(app, ["eval", "libero", "--policy", str(tmp_path), "--suite", "long"])
@@ -164,9 +164,9 @@ def test_load_policy_reads_exports_and_training_runs_strictly(tiny_libero_policy
     import torch
     from safetensors.torch import load_file, save_file
 
-    from train.eval.policy import CheckpointError, load_policy
-    from train.export import ExportConfig
-    from train.export import run as export
+    from sam3d.train.eval.policy import CheckpointError, load_policy
+    from sam3d.train.export import ExportConfig
+    from sam3d.train.export import run as export
 
     plain_dir = export(ExportConfig(checkpoint=str(tiny_libero_policy), out=str(tmp_path / "plain")))
     aligned, pre_a, _ = load_policy(tiny_libero_policy, "cpu")

@@ -1,0 +1,256 @@
+"""`sam3d ingest inspect` and `sam3d ingest convert` (Typer shell only: each builds a frozen config and
+calls a pure function; heavy imports happen inside the commands)."""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import typer
+
+from sam3d.schemas.fileio import atomic_write
+
+ingest_app = typer.Typer(
+    help="Read LeRobot v3, ROS 1 / ROS 2 bags, MCAP and CALVIN; convert bags and MCAP into LeRobot v3.",
+    no_args_is_help=True,
+    add_completion=False,
+    context_settings={"help_option_names": ["-h", "--help"]},
+)
+
+
+@dataclass(frozen=True)
+class InspectConfig:
+    file: Path
+    mapping_out: Path | None = None
+    overwrite: bool = False
+
+
+def _fail(err) -> typer.Exit:
+    from rich.console import Console
+    from rich.markup import escape
+
+    # escape: the message's "[file ..., topic ...]" prefix is not rich markup
+    Console(stderr=True).print(f"[bold red]error:[/] {escape(str(err))}", highlight=False, soft_wrap=True)
+    return typer.Exit(getattr(err, "exit_code", 1))
+
+
+@ingest_app.command("inspect")
+def inspect_cmd(
+    file: Path = typer.Argument(
+        ...,
+        help="A .bag, .db3 or .mcap file, a ROS 2 bag folder, a folder of bags, "
+        "a LeRobot dataset folder or a CALVIN split folder.",
+    ),
+    mapping_out: Path | None = typer.Option(
+        None,
+        "--mapping-out",
+        help="Write the proposed mapping (TOML) here, to edit and pass to `convert "
+        "--mapping`. Without it the proposal is printed.",
+    ),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --mapping-out file."),
+) -> None:
+    """List topics, types, counts, rates and the time span, and propose a mapping."""
+    from sam3d.annotate.ingest.base import IngestError
+
+    try:
+        run_inspect(InspectConfig(file, mapping_out, overwrite))
+    except IngestError as err:
+        raise _fail(err) from None
+
+
+def run_inspect(config: InspectConfig) -> None:
+    from rich.console import Console
+    from rich.markup import escape
+    from rich.table import Table
+
+    from sam3d.annotate.ingest import detect_format
+    from sam3d.annotate.ingest.base import IngestError
+
+    console = Console()
+    kind = detect_format(config.file)
+    if kind != "ros":
+        _inspect_dataset(config.file, console)
+        if config.mapping_out:
+            raise IngestError("a LeRobot or CALVIN input needs no mapping; nothing written", file=config.file)
+        return
+    from rich.progress import Progress, SpinnerColumn, TextColumn
+
+    from sam3d.annotate.ingest.inspect import inspect_path
+
+    with Progress(
+        SpinnerColumn(),
+        TextColumn("{task.description} {task.completed} messages"),
+        console=console,
+        transient=True,
+    ) as bar:
+        task = bar.add_task("reading", total=None)
+        report = inspect_path(config.file, progress=lambda: bar.advance(task))
+    table = Table(
+        title=escape(f"{config.file}  ({report.duration_s:.2f} s, {report.message_count} messages)")
+    )
+    for col in ("topic", "type", "count", "rate Hz", "first s", "last s", "notes"):
+        table.add_column(col, overflow="fold")
+    for t in report.topics:
+        table.add_row(
+            t.topic,
+            t.msgtype,
+            str(t.count),
+            f"{t.rate_hz:.2f}" if t.rate_hz else "-",
+            f"{t.first_s:.3f}" if t.first_s is not None else "-",
+            f"{t.last_s:.3f}" if t.last_s is not None else "-",
+            f"[red]cannot decode: {escape(t.problem)}[/]" if t.problem else escape(t.detail),
+        )
+    console.print(table)
+    for note in report.notes:
+        console.print(f"[yellow]note:[/] {escape(note)}", highlight=False)
+    if report.proposal is None:
+        console.print("[yellow]no camera topic found: no mapping proposed[/]")
+        if config.mapping_out:
+            raise IngestError("no camera topic to propose a mapping from; nothing written", file=config.file)
+        return
+    text = report.mapping_text()
+    if config.mapping_out is None:
+        console.print("\n[bold]proposed mapping[/] (write it with --mapping-out M.toml):")
+        sys.stdout.write(text)
+        return
+    out = Path(config.mapping_out)
+    if out.exists() and not config.overwrite:
+        raise IngestError("mapping file exists (pass --overwrite to replace it)", file=out)
+    atomic_write(out, text)
+    console.print(
+        f"wrote the proposed mapping to {out}: check it, then `sam3d ingest convert {config.file} "
+        f"--mapping {out} --out DIR`",
+        highlight=False,
+    )
+
+
+def _inspect_dataset(path: Path, console) -> None:
+    from sam3d.annotate.ingest import open_source
+
+    src = open_source(path)
+    n = frames = 0
+    for ep in src.episodes():
+        n += 1
+        frames += ep.length
+        last = ep
+    if not n:
+        console.print(f"{path}: no episodes")
+        return
+    console.print(
+        f"{path}: {type(src).__name__}, {n} episodes, {frames} frames at {last.fps:g} fps, cameras "
+        f"{', '.join(last.camera_keys)}, state {last.state.shape[1]}, action {last.action.shape[1]}; "
+        "read directly, no mapping needed",
+        highlight=False,
+    )
+
+
+@ingest_app.command("convert")
+def convert_cmd(
+    src: str = typer.Argument(
+        ...,
+        help="Input: bag / MCAP file, ROS 2 bag folder, folder of bags, LeRobot "
+        "dataset folder or hub repo id, or CALVIN split folder.",
+    ),
+    mapping: Path | None = typer.Option(
+        None,
+        "--mapping",
+        "-m",
+        help="Mapping TOML (needed for bags and MCAP; write one with `sam3d ingest inspect`).",
+    ),
+    out: Path = typer.Option(
+        ...,
+        "--out",
+        "-o",
+        help="Output folder for the LeRobot v3 dataset (must not exist unless --overwrite).",
+    ),
+    skip_bad_episodes: bool = typer.Option(
+        False,
+        "--skip-bad-episodes",
+        help="Leave out bad episodes, recording "
+        "each with its reason in meta/sam3d_ingest.json, instead of failing.",
+    ),
+    overwrite: bool = typer.Option(
+        False, "--overwrite", help="Replace an existing --out folder (only once the new dataset is complete)."
+    ),
+    repo_id: str | None = typer.Option(
+        None, "--repo-id", help="Repo id stored in the dataset (default local/<out name>)."
+    ),
+    vcodec: str = typer.Option(
+        "h264", "--vcodec", help="Video codec for lerobot's encoder: h264, hevc, libsvtav1, libaom-av1."
+    ),
+    pix_fmt: str = typer.Option(
+        "yuv444p",
+        "--pix-fmt",
+        help="Pixel format; yuv444p keeps colour edges sharp, yuv420p is lerobot's default.",
+    ),
+    crf: int = typer.Option(18, "--crf", help="Quality (lower is better and larger)."),
+    video_backend: str = typer.Option(
+        "pyav",
+        "--video-backend",
+        help="Decoder for LeRobot inputs: pyav or torchcodec (needs system FFmpeg).",
+    ),
+    max_episodes: int | None = typer.Option(None, "--max-episodes", help="Stop after this many episodes."),
+) -> None:
+    """Write SRC as a LeRobot v3 dataset with lerobot's own writer (videos encoded, stats computed)."""
+    from sam3d.annotate.ingest.base import IngestError
+    from sam3d.annotate.ingest.convert import ConvertConfig
+
+    config = ConvertConfig(
+        src=src,
+        out=out,
+        mapping=mapping,
+        repo_id=repo_id,
+        vcodec=vcodec,
+        crf=crf,
+        pix_fmt=pix_fmt,
+        skip_bad_episodes=skip_bad_episodes,
+        overwrite=overwrite,
+        video_backend=video_backend,
+        max_episodes=max_episodes,
+    )
+    try:
+        run_convert(config)
+    except IngestError as err:
+        raise _fail(err) from None
+
+
+def run_convert(config) -> None:
+    from rich.console import Console
+    from rich.markup import escape
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from sam3d.annotate.ingest.convert import run
+
+    console = Console()
+    with Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("frames"),
+        TimeElapsedColumn(),
+        console=console,
+    ) as bar:
+        task = bar.add_task("episode 0", total=None)
+        state = {"n": 0}
+
+        def on_episode(ep) -> None:
+            state["n"] += 1
+            bar.update(task, description=f"episode {state['n']}")
+
+        report = run(config, on_frame=lambda n: bar.advance(task, n), on_episode=on_episode)
+    dropped = sum(int(e.get("dropped_ticks", 0)) for e in report.episodes)
+    console.print(
+        f"wrote {len(report.episodes)} episodes, {report.frames} frames to {report.out} "
+        f"({report.fps_throughput:.1f} frames/s)"
+        + (
+            f"; {dropped} clock ticks dropped by sync (per episode in meta/sam3d_ingest.json)"
+            if dropped
+            else ""
+        ),
+        highlight=False,
+    )
+    for s in report.skipped:
+        console.print(
+            f"[yellow]skipped episode {s['episode_index']}:[/] {escape(s['reason'])}", highlight=False
+        )

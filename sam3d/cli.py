@@ -1,0 +1,116 @@
+"""The `sam3d` command line: one root Typer app whose subcommands load lazily.
+
+Each stage registers its commands in `COMMANDS` by module path, so `sam3d train` never imports
+annotation code (no teacher, detector or LLM) and `sam3d --help` stays fast.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+import click
+import typer
+from typer.core import TyperGroup
+
+# name -> (module, attribute, short help). The attribute is a typer.Typer app (a command group or a
+# single command) or a click command.
+COMMANDS: dict[str, tuple[str, str, str]] = {
+    "schema": ("sam3d.schemas.cli", "schema_app", "Export the store contract as JSON Schema."),
+    "verify": ("sam3d.schemas.cli", "verify_app", "Check a feature store against the contract (exit 0/3/1)."),
+    "annotate": (
+        "sam3d.annotate.cli",
+        "app",
+        "Annotate a dataset into a feature store (resumable; runs verify at the end).",
+    ),
+    "inspect": (
+        "sam3d.annotate.report",
+        "app",
+        "Render masks, boxes, token grids and subtasks of a store; HTML report.",
+    ),
+    "train": (
+        "sam3d.train.cli",
+        "train_app",
+        "Train pi0 with the cached object-centric alignment loss (pi0_align).",
+    ),
+    "export": (
+        "sam3d.train.cli",
+        "export_app",
+        "Write a plain lerobot pi0 checkpoint from a pi0_align one (projector dropped).",
+    ),
+    "eval": (
+        "sam3d.train.eval.cli",
+        "eval_app",
+        "Evaluate a policy in LIBERO or CALVIN under the paper's protocols.",
+    ),
+    "probe": (
+        "sam3d.train.eval.cli",
+        "probe_app",
+        "Frozen-representation probe of layer-m features vs the cached targets.",
+    ),
+    "subtasks": (
+        "sam3d.annotate.subtasks.cli",
+        "subtasks_app",
+        "Split an instruction into subtasks with targets.",
+    ),
+    "ingest": (
+        "sam3d.annotate.ingest.cli",
+        "ingest_app",
+        "Inspect bags/MCAP/LeRobot/CALVIN; convert bags and MCAP to LeRobot v3.",
+    ),
+    "teacher": (
+        "sam3d.annotate.teacher.cli",
+        "app",
+        "SAM 3D teacher weights: convert ss_generator.ckpt, make a random one, inspect.",
+    ),
+}
+
+
+class LazyGroup(TyperGroup):
+    """A click group that imports a subcommand's module only when that subcommand is needed."""
+
+    def list_commands(self, ctx: click.Context) -> list[str]:
+        return sorted(COMMANDS)
+
+    def get_command(self, ctx: click.Context, cmd_name: str) -> click.Command | None:
+        if cmd_name not in COMMANDS:
+            return None
+        module, attr, short_help = COMMANDS[cmd_name]
+        obj = getattr(importlib.import_module(module), attr)
+        cmd = typer.main.get_command(obj) if isinstance(obj, typer.Typer) else obj
+        cmd.name = cmd_name
+        # Shell completion is offered once, by the root, not by every subcommand.
+        cmd.params = [p for p in cmd.params if p.name not in ("install_completion", "show_completion")]
+        cmd.short_help = cmd.short_help or short_help
+        return cmd
+
+
+app = typer.Typer(
+    cls=LazyGroup,
+    help="sam3d: SAM3D-guided object-centric representation alignment for pi0.\n\n"
+    "Stage one, `sam3d annotate`, turns raw episodes into a feature store; stage two, `sam3d train`, "
+    "trains lerobot's pi0 against the cached targets.",
+    no_args_is_help=True,
+    add_completion=False,
+    context_settings={"help_option_names": ["-h", "--help"]},
+)
+
+
+@app.callback()
+def _root(
+    version: bool = typer.Option(
+        False, "--version", help="Print the sam3d-vla version and exit.", is_eager=True
+    ),
+) -> None:
+    if version:
+        from importlib.metadata import version as _v
+
+        typer.echo(f"sam3d-vla {_v('sam3d-vla')}")
+        raise typer.Exit()
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,3 @@
+from sam3d.demo.run import main
+
+raise SystemExit(main())
