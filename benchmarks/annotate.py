@@ -142,7 +142,7 @@ def main() -> None:
         return
     tmp = args.work or Path(tempfile.mkdtemp(prefix="sam3d_bench_annotate_"))
     os.environ.setdefault("SAM3D_CACHE", str(tmp / "cache"))
-    from sam3d.annotate.grounding.models import build_tiny
+    from sam3d.annotate.grounding.tiny import build_tiny
     from sam3d.annotate.pipeline.build import ensure_tiny_teacher
     from sam3d.annotate.pipeline.config import default_models_dir
 

@@ -36,8 +36,10 @@ def _rate(fn, n_items: int, repeats: int = 3) -> float:
 def tiny(threads: int) -> None:
     import torch
 
-    from sam3d.annotate.grounding.models import build_tiny, load_detector, load_segmenter
+    from sam3d.annotate.grounding.detect import load_detector
+    from sam3d.annotate.grounding.segment import load_segmenter
     from sam3d.annotate.grounding.step import GroundingConfig, GroundingEpisode, GroundingStep
+    from sam3d.annotate.grounding.tiny import build_tiny
     from sam3d.demo.sample import make_episode
     from sam3d.schemas.records import EpisodeSubtasks, Subtask
 
@@ -63,7 +65,7 @@ def tiny(threads: int) -> None:
             det, seg, GroundingConfig(box_threshold=0.0, text_threshold=0.0, redetect_every=25)
         )
         t0 = time.perf_counter()
-        res = step.run(episode)
+        res = step.ground(episode)
         step_s = time.perf_counter() - t0
         worst = max(c["detector"] for c in res.calls.per_camera.values())
         covered = all(r.has_target or r.reason for r in res.results) and len(res.results) == 200

@@ -23,7 +23,7 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
         "Annotate a dataset into a feature store (resumable; runs verify at the end).",
     ),
     "inspect": (
-        "sam3d.annotate.report",
+        "sam3d.annotate.report.cli",
         "app",
         "Render masks, boxes, token grids and subtasks of a store; HTML report.",
     ),

@@ -4,8 +4,10 @@ never a silent fallback to the CPU."""
 
 from __future__ import annotations
 
+from sam3d.errors import UserError
 
-class DeviceError(ValueError):
+
+class DeviceError(UserError, ValueError):
     """A device or dtype that cannot be had here (the message says which and why)."""
 
 

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import typer
 
+from sam3d.schemas.fileio import atomic_write
 from sam3d.schemas.manifest import Manifest
 from sam3d.schemas.records import EpisodeSubtasks, FrameRow, JournalEntry, SubtaskSpec
 
@@ -39,7 +40,7 @@ def export(
         schema = model.model_json_schema()
         schema["$schema"] = "https://json-schema.org/draft/2020-12/schema"
         path = out_dir / f"{name}.schema.json"
-        path.write_text(json.dumps(schema, indent=2) + "\n")
+        atomic_write(path, json.dumps(schema, indent=2) + "\n")
         typer.echo(f"wrote {path}")
 
 

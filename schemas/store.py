@@ -24,6 +24,7 @@ import pyarrow.parquet as pq
 from safetensors import safe_open
 from safetensors.numpy import save as safetensors_save
 
+from sam3d.errors import UserError
 from sam3d.schemas import codec, layout
 from sam3d.schemas.fileio import atomic_write, sha256_bytes
 from sam3d.schemas.manifest import Manifest
@@ -33,7 +34,7 @@ from sam3d.schemas.version import check_compatible
 PACK_METADATA_KEY = "sam3d"
 
 
-class StoreError(ValueError):
+class StoreError(UserError, ValueError):
     """A store or an episode written to it breaks the contract; the message names the file and episode."""
 
 

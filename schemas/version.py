@@ -7,10 +7,12 @@ meaning of a field. Anything else is refused with both versions in the message.
 
 from __future__ import annotations
 
+from sam3d.errors import UserError
+
 FORMAT_VERSION = "1.0"
 
 
-class IncompatibleStoreError(ValueError):
+class IncompatibleStoreError(UserError, ValueError):
     """The store was written under a format version this code cannot read."""
 
 

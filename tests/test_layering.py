@@ -15,7 +15,12 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 TESTS = ROOT / "tests"
 # import name -> folder, as pyproject.toml's package-dir maps them
-PACKAGES = {"sam3d.annotate": "annotate", "sam3d.train": "train", "sam3d.schemas": "schemas", "sam3d": "sam3d"}
+PACKAGES = {
+    "sam3d.annotate": "annotate",
+    "sam3d.train": "train",
+    "sam3d.schemas": "schemas",
+    "sam3d": "sam3d",
+}
 OLD_NAMES = {"annotate", "train", "schemas", "sam3d_cli"}
 
 
@@ -79,7 +84,9 @@ def _conftests(test: Path) -> list[Path]:
 
 def _reaching(start: list[Path], folder: str) -> dict[str, str]:
     return {
-        str(p.relative_to(ROOT)): str(via.relative_to(ROOT)) for p, via in _closure(start).items() if _in(p, folder)
+        str(p.relative_to(ROOT)): str(via.relative_to(ROOT))
+        for p, via in _closure(start).items()
+        if _in(p, folder)
     }
 
 
@@ -96,7 +103,9 @@ def test_annotate_never_imports_train():
 def test_schemas_hold_no_model_code():
     forbidden = {"sam3d.annotate", "sam3d.train", "torch", "transformers", "timm", "lerobot", "ray"}
     bad = {
-        str(f.relative_to(ROOT)): sorted(n for n in _imports(f) if n.split(".")[0] in forbidden or n.startswith(tuple(forbidden)))
+        str(f.relative_to(ROOT)): sorted(
+            n for n in _imports(f) if n.split(".")[0] in forbidden or n.startswith(tuple(forbidden))
+        )
         for f in _py_files("schemas")
     }
     bad = {f: n for f, n in bad.items() if n}

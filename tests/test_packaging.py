@@ -36,7 +36,8 @@ def test_old_top_level_names_are_not_installed(tmp_path, old):
 
 def test_the_namespace_imports_from_anywhere(tmp_path):
     res = _run(
-        "import sam3d.train, sam3d.annotate, sam3d.schemas, sam3d.cli; print(sam3d.annotate.__file__)", tmp_path
+        "import sam3d.train, sam3d.annotate, sam3d.schemas, sam3d.cli; print(sam3d.annotate.__file__)",
+        tmp_path,
     )
     assert res.returncode == 0, res.stderr
     assert Path(res.stdout.strip()) == ROOT / "annotate" / "__init__.py"

@@ -55,10 +55,21 @@ def test_annotating_the_same_bag_writes_the_same_store(tmp_path):
         assert (new / rel).read_bytes() == (old / rel).read_bytes(), rel
     # The journal's `done` lines carry each episode file's sha256: the same lines, in the same order.
     assert (new / "journal.jsonl").read_text() == (old / "journal.jsonl").read_text()
-    # Step records and the config-only cache key (the subtasks step's) are unchanged.
+    # Step records and the config-only cache key (the subtasks step's) are unchanged. The one exception is
+    # the tiny random teacher's file sha256: that store's teacher was written while safetensors' metadata
+    # order still varied from process to process (two keys; now one), so its bytes were one of two.
     m_old, m_new = (json.loads((s / "manifest.json").read_text()) for s in (old, new))
-    assert [(s["name"], s["version"], s["config_hash"]) for s in m_new["steps"]] == [
-        (s["name"], s["version"], s["config_hash"]) for s in m_old["steps"]
-    ]
+
+    def records(m):
+        out = []
+        for s in m["steps"]:
+            config = {k: v for k, v in s["config"].items() if k != "weights_sha256"}
+            out.append(
+                (s["name"], s["version"], config, [Path(i).name for i in s["model_ids"]])
+            )  # ids: local paths
+        return out
+
+    assert records(m_new) == records(m_old)
+    assert [s["config_hash"] for s in m_new["steps"][:2]] == [s["config_hash"] for s in m_old["steps"][:2]]
     key = lambda s: sorted(p.name for p in (s / "step_cache").iterdir() if p.name.startswith("subtasks"))  # noqa: E731
     assert key(new) == key(old)

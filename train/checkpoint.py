@@ -22,6 +22,7 @@ from typing import Any
 
 import torch
 
+from sam3d.errors import UserError
 from sam3d.schemas.fileio import atomic_write_json, replace_dir
 
 CHECKPOINTS = "checkpoints"
@@ -34,7 +35,7 @@ EMA_FILE = "ema.safetensors"
 TRAIN_CONFIG = "train_config.json"
 
 
-class RunDirError(ValueError):
+class RunDirError(UserError, ValueError):
     """The run folder does not hold what the command needs (no checkpoint to resume, or a run already there)."""
 
 

@@ -7,171 +7,140 @@ does not hold what the flags say, a checkpoint whose weights don't match), with 
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from pathlib import Path
+from typing import Annotated
 
 import typer
 
-EXIT_BAD_INPUT = 2
+from sam3d.shell import user_errors
+from sam3d.train.presets import TrainConfig
 
 train_app = typer.Typer(add_completion=False)
 export_app = typer.Typer(add_completion=False)
 
 
-def _fail(message: str) -> typer.Exit:
-    typer.secho(f"error: {message}", err=True, fg=typer.colors.RED)
-    return typer.Exit(EXIT_BAD_INPUT)
-
-
-def _user_errors() -> tuple[type[Exception], ...]:
-    from sam3d.schemas.store import StoreError
-    from sam3d.schemas.version import IncompatibleStoreError
-    from sam3d.train.checkpoint import RunDirError
-    from sam3d.train.data import StoreMismatchError
-    from sam3d.train.export import ExportError
-    from sam3d.train.loop import SetupError
-    from sam3d.train.policy.modeling_pi0_align import WeightsMismatchError
-
-    return (
-        StoreMismatchError,
-        RunDirError,
-        WeightsMismatchError,
-        ExportError,
-        StoreError,
-        IncompatibleStoreError,
-        SetupError,
-    )
-
-
 @train_app.command("train")
 def train(
-    cache: Path = typer.Option(
-        ...,
-        "--cache",
-        help="The feature store written by `sam3d annotate` (its manifest "
-        "names the LeRobot dataset to train on).",
-    ),
-    out: Path = typer.Option(
-        ..., "--out", help="Run folder: checkpoints/, metrics.jsonl, tb/, loss_curve.png, train_config.json."
-    ),
-    preset: str = typer.Option(
-        "tiny",
-        "--preset",
-        help="tiny: a tiny random pi0 and a local tokenizer (CPU, "
-        "seconds); pi0_libero: openpi's pi0_libero recipe from lerobot/pi0_base.",
-    ),
-    steps: int | None = typer.Option(
-        None,
-        "--steps",
-        help="Total optimiser steps of the run (a resumed run continues up to this). Default: the preset's.",
-    ),
-    resume: bool = typer.Option(
-        False,
-        "--resume",
-        help="Continue the run in --out from its last checkpoint "
-        "(weights, optimiser, schedule, EMA, RNG and data position).",
-    ),
-    init: str | None = typer.Option(
-        None,
-        "--init",
-        help="Base pi0 weights: a local checkpoint folder or a hub "
-        "id already in the local cache. Default: the preset's (tiny: random).",
-    ),
-    batch_size: int | None = typer.Option(None, "--batch-size", help="Samples per process per micro-batch."),
-    grad_accum: int | None = typer.Option(None, "--grad-accum", help="Micro-batches per optimiser step."),
-    num_workers: int | None = typer.Option(None, "--num-workers", help="DataLoader worker processes."),
-    alpha: float | None = typer.Option(
-        None,
-        "--alpha",
-        help="Weight of the alignment loss (0.25 with the default "
-        "'sum' reduction equals Spatial Forcing's 0.5 on 1-cos); 0 trains plain pi0.",
-    ),
-    layer: int | None = typer.Option(None, "--layer", help="Gemma layer (1-based) whose output is aligned."),
-    ema: float | None = typer.Option(
-        None, "--ema", help="EMA decay of the weights, e.g. 0.99 (openpi); 0 = off."
-    ),
-    bf16: bool | None = typer.Option(None, "--bf16/--no-bf16", help="bf16 autocast (fp32 master weights)."),
-    gradient_checkpointing: bool | None = typer.Option(
-        None,
-        "--gradient-checkpointing/--no-gradient-checkpointing",
-        help="Recompute activations in backward.",
-    ),
-    fsdp: bool = typer.Option(
-        False,
-        "--fsdp",
-        help="Shard weights, gradients and optimiser state with FSDP2 (under torchrun / accelerate launch).",
-    ),
-    seed: int | None = typer.Option(None, "--seed", help="Seed of initialisation, data order and noise."),
-    save_every: int | None = typer.Option(
-        None, "--save-every", help="Checkpoint every N steps (0: only at the end)."
-    ),
-    log_every: int | None = typer.Option(None, "--log-every", help="Log metrics every N steps."),
+    cache: Annotated[
+        Path,
+        typer.Option(
+            help="The feature store written by `sam3d annotate` (its manifest names the LeRobot dataset to "
+            "train on)."
+        ),
+    ],
+    out: Annotated[
+        Path,
+        typer.Option(help="Run folder: checkpoints/, metrics.jsonl, tb/, loss_curve.png, train_config.json."),
+    ],
+    preset: Annotated[
+        str,
+        typer.Option(
+            help="tiny: a tiny random pi0 and a local tokenizer (CPU, seconds); pi0_libero: openpi's "
+            "pi0_libero recipe from lerobot/pi0_base."
+        ),
+    ] = TrainConfig.preset,
+    # Every option below defaults to None: the preset's value.
+    steps: Annotated[
+        int | None,
+        typer.Option(
+            help="Total optimiser steps of the run (a resumed run continues up to this). Default: the preset's."
+        ),
+    ] = None,
+    resume: Annotated[
+        bool,
+        typer.Option(
+            "--resume",
+            help="Continue the run in --out from its last checkpoint (weights, optimiser, schedule, EMA, RNG "
+            "and data position).",
+        ),
+    ] = False,
+    init: Annotated[
+        str | None,
+        typer.Option(
+            help="Base pi0 weights: a local checkpoint folder or a hub id already in the local cache. "
+            "Default: the preset's (tiny: random)."
+        ),
+    ] = None,
+    batch_size: Annotated[int | None, typer.Option(help="Samples per process per micro-batch.")] = None,
+    grad_accum: Annotated[int | None, typer.Option(help="Micro-batches per optimiser step.")] = None,
+    num_workers: Annotated[int | None, typer.Option(help="DataLoader worker processes.")] = None,
+    align_alpha: Annotated[
+        float | None,
+        typer.Option(
+            "--alpha",
+            help="Weight of the alignment loss (0.25 with the default 'sum' reduction equals Spatial "
+            "Forcing's 0.5 on 1-cos); 0 trains plain pi0.",
+        ),
+    ] = None,
+    align_layer: Annotated[
+        int | None, typer.Option("--layer", help="Gemma layer (1-based) whose output is aligned.")
+    ] = None,
+    ema_decay: Annotated[
+        float | None, typer.Option("--ema", help="EMA decay of the weights, e.g. 0.99 (openpi); 0 = off.")
+    ] = None,
+    bf16: Annotated[
+        bool | None, typer.Option("--bf16/--no-bf16", help="bf16 autocast (fp32 master weights).")
+    ] = None,
+    gradient_checkpointing: Annotated[
+        bool | None,
+        typer.Option(
+            "--gradient-checkpointing/--no-gradient-checkpointing", help="Recompute activations in backward."
+        ),
+    ] = None,
+    fsdp: Annotated[
+        bool,
+        typer.Option(
+            "--fsdp",
+            help="Shard weights, gradients and optimiser state with FSDP2 (under torchrun / accelerate launch).",
+        ),
+    ] = False,
+    seed: Annotated[int | None, typer.Option(help="Seed of initialisation, data order and noise.")] = None,
+    save_every: Annotated[
+        int | None, typer.Option(help="Checkpoint every N steps (0: only at the end).")
+    ] = None,
+    log_every: Annotated[int | None, typer.Option(help="Log metrics every N steps.")] = None,
 ) -> None:
     """Train pi0 with the cached object-centric alignment loss (the `pi0_align` lerobot policy)."""
-    import dataclasses
-
-    from sam3d.train.presets import PRESETS
+    options = dict(locals())  # every parameter, named as the preset override it is
     from sam3d.train.presets import preset as make_preset
 
-    if preset not in PRESETS:
-        raise _fail(f"unknown preset {preset!r}; choose from {', '.join(sorted(PRESETS))}")
-    base = PRESETS[preset]
-    policy = dataclasses.replace(
-        base.policy,
-        **{k: v for k, v in {"align_alpha": alpha, "align_layer": layer}.items() if v is not None},
-    )
-    try:
+    ema = options.pop("ema_decay")
+    # A ValueError here is an option's bad value (an unknown preset, --steps 0): exit 2.
+    with user_errors(ValueError):
         cfg = make_preset(
-            preset,
-            cache=str(cache),
-            out=str(out),
-            steps=steps,
-            resume=resume,
-            init=init,
-            batch_size=batch_size,
-            grad_accum=grad_accum,
-            num_workers=num_workers,
-            bf16=bf16,
-            gradient_checkpointing=gradient_checkpointing,
-            fsdp=fsdp or None,
-            seed=seed,
-            save_every=save_every,
-            log_every=log_every,
-            policy=policy,
+            options.pop("preset"), **options | {"cache": str(cache), "out": str(out), "fsdp": fsdp or None}
         )
-        if ema is not None:
+        if ema is not None:  # --ema 0 turns the preset's EMA off, so 0 cannot mean "the preset's"
             cfg = dataclasses.replace(cfg, ema_decay=ema or None)
-    except ValueError as e:
-        raise _fail(str(e)) from e
 
     from sam3d.train.loop import run
 
-    try:
+    with user_errors():
         run_dir = run(cfg)
-    except _user_errors() as e:
-        raise _fail(str(e)) from e
     if os.environ.get("RANK", "0") == "0":  # one line under torchrun, not one per process
         typer.echo(f"trained {cfg.steps} steps: {run_dir}")
 
 
 @export_app.command("export")
 def export(
-    checkpoint: Path = typer.Argument(
-        ...,
-        help="A pi0_align run folder (its last checkpoint), "
-        "RUN/checkpoints/<step>, or its pretrained_model/.",
-    ),
-    out: Path = typer.Option(..., "--out", help="Folder for the plain lerobot pi0 checkpoint."),
-    ema: bool | None = typer.Option(
-        None, "--ema/--no-ema", help="Export the EMA weights (default: when the run kept them)."
-    ),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Replace a non-empty --out."),
+    checkpoint: Annotated[
+        Path,
+        typer.Argument(
+            help="A pi0_align run folder (its last checkpoint), RUN/checkpoints/<step>, or its pretrained_model/."
+        ),
+    ],
+    out: Annotated[Path, typer.Option(help="Folder for the plain lerobot pi0 checkpoint.")],
+    ema: Annotated[
+        bool | None,
+        typer.Option("--ema/--no-ema", help="Export the EMA weights (default: when the run kept them)."),
+    ] = None,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace a non-empty --out.")] = False,
 ) -> None:
     """Write a plain lerobot pi0 checkpoint (projector dropped) that PI0Policy.from_pretrained loads."""
     from sam3d.train.export import ExportConfig, run
 
-    try:
+    with user_errors():
         path = run(ExportConfig(checkpoint=str(checkpoint), out=str(out), ema=ema, overwrite=overwrite))
-    except _user_errors() as e:
-        raise _fail(str(e)) from e
     typer.echo(f"exported plain pi0: {path}")

@@ -26,6 +26,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset, Sampler
 
+from sam3d.errors import UserError
 from sam3d.schemas.manifest import Manifest
 from sam3d.schemas.store import StoreError, StoreReader
 from sam3d.schemas.version import IncompatibleStoreError
@@ -35,7 +36,7 @@ from sam3d.train.policy.modeling_pi0_align import ALIGN_MASK, ALIGN_TOKENS
 SIGLIP_PATCH = 14
 
 
-class StoreMismatchError(ValueError):
+class StoreMismatchError(UserError, ValueError):
     """The store does not fit the policy or the dataset; the message names each difference."""
 
 

@@ -16,6 +16,7 @@ from contextlib import nullcontext
 from dataclasses import dataclass, fields
 from pathlib import Path
 
+from sam3d.errors import UserError
 from sam3d.schemas.fileio import replace_dir
 from sam3d.train import checkpoint as ckpt_io
 from sam3d.train.tiny import TINY_SIDECAR, tiny_pi0, tiny_spec_of
@@ -24,7 +25,7 @@ PREPROCESSOR = "policy_preprocessor.json"
 TOKENIZER_DIR = "tokenizer"
 
 
-class ExportError(ValueError):
+class ExportError(UserError, ValueError):
     """The input is not a pi0_align checkpoint, or the output folder is taken."""
 
 

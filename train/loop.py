@@ -16,6 +16,7 @@ from pathlib import Path
 
 import torch
 
+from sam3d.errors import UserError
 from sam3d.train import checkpoint as ckpt_io
 from sam3d.train.data import (
     EpochSampler,
@@ -226,7 +227,7 @@ def run(cfg: TrainConfig) -> Path:
     return run_dir
 
 
-class SetupError(ValueError):
+class SetupError(UserError, ValueError):
     """The requested training setup cannot run here (the message says why)."""
 
 

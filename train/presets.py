@@ -124,6 +124,13 @@ PRESETS: dict[str, TrainConfig] = {
 
 
 def preset(name: str, **overrides: Any) -> TrainConfig:
+    """The named preset with `overrides`, each a TrainConfig or a PolicySpec field (None: the preset's)."""
     if name not in PRESETS:
-        raise ValueError(f"unknown preset {name!r}; choose from {sorted(PRESETS)}")
-    return dataclasses.replace(PRESETS[name], **{k: v for k, v in overrides.items() if v is not None})
+        raise ValueError(f"unknown preset {name!r}; choose from {', '.join(sorted(PRESETS))}")
+    base = PRESETS[name]
+    given = {k: v for k, v in overrides.items() if v is not None}
+    policy_fields = {f.name for f in dataclasses.fields(PolicySpec)}
+    policy = {k: given.pop(k) for k in list(given) if k in policy_fields}
+    if policy:
+        given["policy"] = dataclasses.replace(given.get("policy", base.policy), **policy)
+    return dataclasses.replace(base, **given)

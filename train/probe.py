@@ -27,11 +27,12 @@ import numpy as np
 import torch
 from torch import nn
 
+from sam3d.errors import UserError
 from sam3d.schemas.fileio import atomic_path
 from sam3d.train.losses import masked_normalized_mse
 
 
-class ProbeError(ValueError):
+class ProbeError(UserError, ValueError):
     """Bad probe input: the store, the dataset or a policy do not fit together (the message says how)."""
 
 

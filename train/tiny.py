@@ -94,26 +94,21 @@ def tiny_pi0(spec: TinyPi0Spec) -> Iterator[None]:
     the same spec (the inner block changes nothing) and refused with another."""
     from lerobot.policies.pi0 import modeling_pi0 as m
 
+    # variant -> (width, mlp_dim): the VLM backbone and the action expert share depth, heads and head_dim
+    widths = {"gemma_2b": (spec.width, spec.mlp_dim), "gemma_300m": (spec.expert_width, spec.expert_mlp_dim)}
+
     def gemma_config(variant: str):
-        if variant == "gemma_2b":
-            return m.GemmaConfig(
-                width=spec.width,
-                depth=spec.depth,
-                mlp_dim=spec.mlp_dim,
-                num_heads=_NUM_HEADS,
-                num_kv_heads=1,
-                head_dim=spec.head_dim,
-            )
-        if variant == "gemma_300m":
-            return m.GemmaConfig(
-                width=spec.expert_width,
-                depth=spec.depth,
-                mlp_dim=spec.expert_mlp_dim,
-                num_heads=_NUM_HEADS,
-                num_kv_heads=1,
-                head_dim=spec.head_dim,
-            )
-        raise ValueError(f"Unknown variant: {variant}")
+        if variant not in widths:
+            raise ValueError(f"Unknown variant: {variant}")
+        width, mlp_dim = widths[variant]
+        return m.GemmaConfig(
+            width=width,
+            depth=spec.depth,
+            mlp_dim=mlp_dim,
+            num_heads=_NUM_HEADS,
+            num_kv_heads=1,
+            head_dim=spec.head_dim,
+        )
 
     with _patch_lock:
         if _active:

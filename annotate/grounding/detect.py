@@ -14,22 +14,16 @@ from typing import Any, Protocol
 import numpy as np
 
 from sam3d.annotate.grounding.instances import Detection
-from sam3d.annotate.grounding.models import ModelLoadError, inference_context
+from sam3d.annotate.grounding.models import (
+    CallStats,
+    ModelLoadError,
+    inference_context,
+    load_pretrained_strict,
+    open_checkpoint,
+    quiet_transformers,
+)
 
-
-@dataclass
-class CallStats:
-    """Model invocations: `frames` counts every frame passed (a batch of n counts n), `batches` the
-    forward passes, `seconds` the wall time spent in them (pre/post-processing included)."""
-
-    frames: int = 0
-    batches: int = 0
-    seconds: float = 0.0
-
-    def add(self, frames: int, seconds: float) -> None:
-        self.frames += frames
-        self.batches += 1
-        self.seconds += seconds
+DEFAULT_DETECTOR = "IDEA-Research/grounding-dino-base"
 
 
 class Detector(Protocol):
@@ -51,7 +45,7 @@ def grounding_prompt(phrase: str) -> str:
 
 @dataclass
 class GroundingDinoDetector:
-    """`GroundingDinoForObjectDetection` + its processor, loaded once (see `models.load_detector`)."""
+    """`GroundingDinoForObjectDetection` + its processor, loaded once (see `load_detector` below)."""
 
     model: Any
     processor: Any
@@ -193,3 +187,30 @@ class YoloWorldDetector:
                 out.append(sorted(dets, key=lambda d: (-d.score, d.box)))
             self.stats.add(len(chunk), time.perf_counter() - t0)
         return out
+
+
+def load_detector(
+    path_or_id: str | os.PathLike = DEFAULT_DETECTOR,
+    *,
+    device: str | None = "auto",
+    dtype: str | None = "auto",
+    batch_size: int = 16,
+) -> GroundingDinoDetector:
+    """A Grounding DINO checkpoint (hub id or folder) -> `GroundingDinoDetector`, loaded once, ready."""
+    from transformers import GroundingDinoForObjectDetection, GroundingDinoProcessor
+
+    folder, dev, torch_dtype = open_checkpoint(
+        path_or_id, "detector", ("grounding-dino",), device, dtype, need_tokenizer=True
+    )
+    model = load_pretrained_strict(GroundingDinoForObjectDetection, folder, "detector", torch_dtype, dev)
+    with quiet_transformers():
+        processor = GroundingDinoProcessor.from_pretrained(folder.folder)
+    return GroundingDinoDetector(
+        model=model,
+        processor=processor,
+        model_id=folder.model_id,
+        weights_sha256=folder.weights_sha256(),
+        device=dev,
+        dtype=torch_dtype,
+        batch_size=batch_size,
+    )

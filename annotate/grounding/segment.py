@@ -8,6 +8,7 @@ session's feature cache, so a subtask's frames are never all decoded or resized 
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -15,9 +16,16 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from sam3d.annotate.grounding.detect import CallStats
 from sam3d.annotate.grounding.instances import Box
-from sam3d.annotate.grounding.models import inference_context
+from sam3d.annotate.grounding.models import (
+    CallStats,
+    inference_context,
+    load_pretrained_strict,
+    open_checkpoint,
+    quiet_transformers,
+)
+
+DEFAULT_SEGMENTER = "facebook/sam2.1-hiera-large"
 
 
 class FrameSource(Protocol):
@@ -41,7 +49,7 @@ class SeedMask:
 
 @dataclass
 class Sam2Segmenter:
-    """Both SAM2.1 models and their processors, loaded once from one checkpoint (`models.load_segmenter`)."""
+    """Both SAM2.1 models and their processors, loaded once from one checkpoint (`load_segmenter`)."""
 
     image_model: Any
     image_processor: Any
@@ -211,3 +219,33 @@ class Sam2Track:
         logit = float(out.object_score_logits.flatten()[0])
         self.seg.video_stats.add(1, time.perf_counter() - t0)
         return mask, logit
+
+
+def load_segmenter(
+    path_or_id: str | os.PathLike = DEFAULT_SEGMENTER,
+    *,
+    device: str | None = "auto",
+    dtype: str | None = "auto",
+    batch_size: int = 16,
+) -> Sam2Segmenter:
+    """A SAM2.1 checkpoint (hub id or folder) -> `Sam2Segmenter` with the image model (box -> mask) and the
+    video model (propagation), both from the same weights file."""
+    from transformers import Sam2Model, Sam2Processor, Sam2VideoModel, Sam2VideoProcessor
+
+    folder, dev, torch_dtype = open_checkpoint(path_or_id, "segmenter", ("sam2_video", "sam2"), device, dtype)
+    image_model = load_pretrained_strict(Sam2Model, folder, "segmenter", torch_dtype, dev)
+    video_model = load_pretrained_strict(Sam2VideoModel, folder, "segmenter", torch_dtype, dev)
+    with quiet_transformers():
+        image_processor = Sam2Processor.from_pretrained(folder.folder)
+        video_processor = Sam2VideoProcessor.from_pretrained(folder.folder)
+    return Sam2Segmenter(
+        image_model=image_model,
+        image_processor=image_processor,
+        video_model=video_model,
+        video_processor=video_processor,
+        model_id=folder.model_id,
+        weights_sha256=folder.weights_sha256(),
+        device=dev,
+        dtype=torch_dtype,
+        batch_size=batch_size,
+    )

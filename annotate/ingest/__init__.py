@@ -1,5 +1,8 @@
 """Ingest: every input format as one lazy stream of episodes (see `base.py` for the interface).
 
+"Ingest" names the stage: this package, the `sam3d ingest` command and `IngestError`. A `Source` is one
+opened input (a dataset, a bag, a folder of bags), what the stage reads episodes from.
+
 `open_source(path, mapping=None)` picks the reader from what `path` is:
 
 | path                                                         | source          | mapping |

@@ -23,8 +23,10 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from sam3d.errors import UserError
 
-class IngestError(Exception):
+
+class IngestError(UserError):
     """Bad input. The message names the file, topic, episode and message index where they are known;
     the CLI prints it and exits non-zero (`exit_code`)."""
 

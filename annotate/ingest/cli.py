@@ -6,10 +6,13 @@ from __future__ import annotations
 import sys
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Annotated
 
 import typer
 
+from sam3d.annotate.ingest.convert import ConvertConfig
 from sam3d.schemas.fileio import atomic_write
+from sam3d.shell import command_from, user_errors
 
 ingest_app = typer.Typer(
     help="Read LeRobot v3, ROS 1 / ROS 2 bags, MCAP and CALVIN; convert bags and MCAP into LeRobot v3.",
@@ -26,37 +29,29 @@ class InspectConfig:
     overwrite: bool = False
 
 
-def _fail(err) -> typer.Exit:
-    from rich.console import Console
-    from rich.markup import escape
-
-    # escape: the message's "[file ..., topic ...]" prefix is not rich markup
-    Console(stderr=True).print(f"[bold red]error:[/] {escape(str(err))}", highlight=False, soft_wrap=True)
-    return typer.Exit(getattr(err, "exit_code", 1))
-
-
 @ingest_app.command("inspect")
 def inspect_cmd(
-    file: Path = typer.Argument(
-        ...,
-        help="A .bag, .db3 or .mcap file, a ROS 2 bag folder, a folder of bags, "
-        "a LeRobot dataset folder or a CALVIN split folder.",
-    ),
-    mapping_out: Path | None = typer.Option(
-        None,
-        "--mapping-out",
-        help="Write the proposed mapping (TOML) here, to edit and pass to `convert "
-        "--mapping`. Without it the proposal is printed.",
-    ),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --mapping-out file."),
+    file: Annotated[
+        Path,
+        typer.Argument(
+            help="A .bag, .db3 or .mcap file, a ROS 2 bag folder, a folder of bags, a LeRobot dataset folder "
+            "or a CALVIN split folder."
+        ),
+    ],
+    mapping_out: Annotated[
+        Path | None,
+        typer.Option(
+            help="Write the proposed mapping (TOML) here, to edit and pass to `convert --mapping`. Without it "
+            "the proposal is printed."
+        ),
+    ] = InspectConfig.mapping_out,
+    overwrite: Annotated[
+        bool, typer.Option("--overwrite", help="Replace an existing --mapping-out file.")
+    ] = InspectConfig.overwrite,
 ) -> None:
     """List topics, types, counts, rates and the time span, and propose a mapping."""
-    from sam3d.annotate.ingest.base import IngestError
-
-    try:
+    with user_errors():
         run_inspect(InspectConfig(file, mapping_out, overwrite))
-    except IngestError as err:
-        raise _fail(err) from None
 
 
 def run_inspect(config: InspectConfig) -> None:
@@ -145,77 +140,46 @@ def _inspect_dataset(path: Path, console) -> None:
     )
 
 
-@ingest_app.command("convert")
-def convert_cmd(
-    src: str = typer.Argument(
-        ...,
-        help="Input: bag / MCAP file, ROS 2 bag folder, folder of bags, LeRobot "
-        "dataset folder or hub repo id, or CALVIN split folder.",
+# Every option of `sam3d ingest convert`, in --help order; type and default are ConvertConfig's.
+CONVERT_OPTIONS = {
+    "src": typer.Argument(
+        help="Input: bag / MCAP file, ROS 2 bag folder, folder of bags, LeRobot dataset folder or hub repo id, "
+        "or CALVIN split folder."
     ),
-    mapping: Path | None = typer.Option(
-        None,
+    "mapping": typer.Option(
         "--mapping",
         "-m",
         help="Mapping TOML (needed for bags and MCAP; write one with `sam3d ingest inspect`).",
     ),
-    out: Path = typer.Option(
-        ...,
-        "--out",
-        "-o",
-        help="Output folder for the LeRobot v3 dataset (must not exist unless --overwrite).",
+    "out": typer.Option(
+        "--out", "-o", help="Output folder for the LeRobot v3 dataset (must not exist unless --overwrite)."
     ),
-    skip_bad_episodes: bool = typer.Option(
-        False,
+    "skip_bad_episodes": typer.Option(
         "--skip-bad-episodes",
-        help="Leave out bad episodes, recording "
-        "each with its reason in meta/sam3d_ingest.json, instead of failing.",
+        help="Leave out bad episodes, recording each with its reason in meta/sam3d_ingest.json, instead of "
+        "failing.",
     ),
-    overwrite: bool = typer.Option(
-        False, "--overwrite", help="Replace an existing --out folder (only once the new dataset is complete)."
+    "overwrite": typer.Option(
+        "--overwrite", help="Replace an existing --out folder (only once the new dataset is complete)."
     ),
-    repo_id: str | None = typer.Option(
-        None, "--repo-id", help="Repo id stored in the dataset (default local/<out name>)."
-    ),
-    vcodec: str = typer.Option(
-        "h264", "--vcodec", help="Video codec for lerobot's encoder: h264, hevc, libsvtav1, libaom-av1."
-    ),
-    pix_fmt: str = typer.Option(
-        "yuv444p",
-        "--pix-fmt",
-        help="Pixel format; yuv444p keeps colour edges sharp, yuv420p is lerobot's default.",
-    ),
-    crf: int = typer.Option(18, "--crf", help="Quality (lower is better and larger)."),
-    video_backend: str = typer.Option(
-        "pyav",
-        "--video-backend",
-        help="Decoder for LeRobot inputs: pyav or torchcodec (needs system FFmpeg).",
-    ),
-    max_episodes: int | None = typer.Option(None, "--max-episodes", help="Stop after this many episodes."),
-) -> None:
+    "repo_id": "Repo id stored in the dataset (default local/<out name>).",
+    "vcodec": "Video codec for lerobot's encoder: h264, hevc, libsvtav1, libaom-av1.",
+    "pix_fmt": "Pixel format; yuv444p keeps colour edges sharp, yuv420p is lerobot's default.",
+    "crf": "Quality (lower is better and larger).",
+    "video_backend": "Decoder for LeRobot inputs: pyav or torchcodec (needs system FFmpeg).",
+    "max_episodes": "Stop after this many episodes.",
+}
+
+
+@ingest_app.command("convert")
+@command_from(ConvertConfig, CONVERT_OPTIONS, types={"crf": int, "pix_fmt": str})
+def convert_cmd(**options) -> None:
     """Write SRC as a LeRobot v3 dataset with lerobot's own writer (videos encoded, stats computed)."""
-    from sam3d.annotate.ingest.base import IngestError
-    from sam3d.annotate.ingest.convert import ConvertConfig
-
-    config = ConvertConfig(
-        src=src,
-        out=out,
-        mapping=mapping,
-        repo_id=repo_id,
-        vcodec=vcodec,
-        crf=crf,
-        pix_fmt=pix_fmt,
-        skip_bad_episodes=skip_bad_episodes,
-        overwrite=overwrite,
-        video_backend=video_backend,
-        max_episodes=max_episodes,
-    )
-    try:
-        run_convert(config)
-    except IngestError as err:
-        raise _fail(err) from None
+    with user_errors():
+        run_convert(ConvertConfig(**options))
 
 
-def run_convert(config) -> None:
+def run_convert(config: ConvertConfig) -> None:
     from rich.console import Console
     from rich.markup import escape
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn

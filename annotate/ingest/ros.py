@@ -3,111 +3,25 @@
 A path is one recording (a `.bag`, a bare `.db3` / `.mcap`, a ROS 2 bag folder, split files included) or a
 folder of recordings: with `split = "file"` each is one episode, otherwise they are merged in time and cut
 by marker or gap. Each episode is read in one pass for its timestamps, state, action and instruction;
-images are decoded later, when `Episode.frames()` is iterated, by a fresh read of the episode's window.
+images are decoded later, when `Episode.frames()` is iterated, by a fresh read of the episode's window
+(`ros_frames.py`). The mapped fields of a message are read by `fields.py`.
 """
 
 from __future__ import annotations
 
-from collections import deque
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
-from functools import partial
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
 from sam3d.annotate.ingest.base import Episode, IngestError, SkippedEpisode, check_finite
+from sam3d.annotate.ingest.fields import header_stamp_ns, text_of, vector_of
 from sam3d.annotate.ingest.images import decode_image_message
 from sam3d.annotate.ingest.mapping import Mapping, VectorMap
 from sam3d.annotate.ingest.messages import MessageLog, is_bag_path, open_log
+from sam3d.annotate.ingest.ros_frames import WindowFrames
 from sam3d.annotate.ingest.sync import check_monotonic, median_rate, reconcile, synchronise
-
-# ------------------------------------------------------------------------------------ message fields
-
-
-def get_path(msg: Any, path: str) -> Any:
-    """`a.b.c` on message objects, protobuf messages and JSON dicts; over a list, applied to each item."""
-    value = msg
-    for part in path.split("."):
-        if isinstance(value, (list, tuple)) and value and not isinstance(value[0], (int, float)):
-            value = [_attr(v, part, path) for v in value]
-        else:
-            value = _attr(value, part, path)
-    return value
-
-
-def _attr(obj: Any, name: str, path: str) -> Any:
-    if isinstance(obj, dict):
-        if name not in obj:
-            raise IngestError(f"message has no field {path!r} (keys: {sorted(obj)})")
-        return obj[name]
-    if not hasattr(obj, name):
-        fields = [f for f in dir(obj) if not f.startswith("_")][:20]
-        raise IngestError(f"message has no field {path!r} (fields: {fields})")
-    return getattr(obj, name)
-
-
-def default_vector_field(msgtype: str, msg: Any) -> str:
-    if msgtype.endswith("JointState") or msgtype.endswith("JointStates"):
-        return "position" if not msgtype.startswith("foxglove") else "joints.position"
-    if msgtype.endswith("MultiArray"):
-        return "data"
-    if isinstance(msg, dict):
-        for name in ("position", "data", "values"):
-            if name in msg:
-                return name
-    raise IngestError(
-        f"no default field for message type {msgtype!r}: set `field` or `fields` in the mapping"
-    )
-
-
-def vector_of(msg: Any, spec: VectorMap, msgtype: str) -> np.ndarray:
-    """The mapped number vector of one message, float64 (reordered by joint `names` when given)."""
-    if spec.names and spec.field is None and spec.fields is None and _has(msg, "name"):
-        names = list(get_path(msg, "name"))
-        values = np.asarray(get_path(msg, "position"), np.float64).reshape(-1)
-        try:
-            return values[[names.index(n) for n in spec.names]]
-        except ValueError:
-            missing = [n for n in spec.names if n not in names]
-            raise IngestError(f"joint names {missing} not in the message's names {names}") from None
-    paths = spec.fields or [spec.field or default_vector_field(msgtype, msg)]
-    parts = [np.asarray(get_path(msg, p), np.float64).reshape(-1) for p in paths]
-    return np.concatenate(parts) if len(parts) > 1 else parts[0]
-
-
-def _has(msg: Any, name: str) -> bool:
-    return name in msg if isinstance(msg, dict) else hasattr(msg, name)
-
-
-def header_stamp_ns(msg: Any) -> int | None:
-    """The header / timestamp field in ns (ROS `header.stamp`, foxglove `timestamp`), None without one."""
-    if isinstance(msg, dict):
-        ts = msg.get("timestamp") or (msg.get("header") or {}).get("stamp")
-        if isinstance(ts, dict):
-            return int(ts.get("sec", 0)) * 10**9 + int(ts.get("nsec", ts.get("nanosec", 0)))
-        return None
-    header = getattr(msg, "header", None)
-    stamp = getattr(header, "stamp", None) if header is not None else None
-    if stamp is not None:
-        return int(stamp.sec) * 10**9 + int(stamp.nanosec)
-    ts = getattr(msg, "timestamp", None)
-    if ts is not None and hasattr(ts, "seconds"):
-        return int(ts.seconds) * 10**9 + int(ts.nanos)
-    return None
-
-
-def text_of(msg: Any, field_path: str | None) -> str:
-    if field_path:
-        return str(get_path(msg, field_path))
-    for name in ("data", "text"):
-        if _has(msg, name):
-            return str(get_path(msg, name))
-    raise IngestError("instruction message has no `data` or `text` field: set instruction.field")
-
-
-# -------------------------------------------------------------------------------------------- source
 
 
 @dataclass
@@ -341,22 +255,11 @@ class RosSource:
 
         state_names = tuple(m.state.names) if m.state.names else self._names(log, m.state, vectors["state"])
         action_names = tuple(m.action.names) if m.action.names else None
-        frame_index = {key: res.indices[topic] for key, topic in cams.items()}
-        set_reader = partial(
-            _read_frame_sets,
+        frames = WindowFrames(
             tuple(rec),
             cams,
             window,
-            frame_index,
-            {k: shapes[t] for k, t in cams.items()},
-            index,
-        )
-        reader = partial(
-            _read_frames,
-            tuple(rec),
-            cams,
-            window,
-            frame_index,
+            {key: res.indices[topic] for key, topic in cams.items()},
             {k: shapes[t] for k, t in cams.items()},
             index,
         )
@@ -380,8 +283,8 @@ class RosSource:
             state=vectors["state"][res.indices[m.state.topic]].astype(np.float32),
             action=vectors["action"][res.indices[m.action.topic]].astype(np.float32),
             timestamps=(res.ticks_ns - first_tick) / 1e9,
-            read_frames=reader,
-            read_frame_sets=set_reader,
+            read_frames=frames.frames,
+            read_frame_sets=frames.frame_sets,
             state_names=state_names,
             action_names=action_names,
             origin=log.name,
@@ -411,104 +314,4 @@ def _unread_hint(log: MessageLog, topic: str) -> str:
     return (
         f"; the file's index counts {n} messages on it but none could be read (a ROS 2 metadata.yaml "
         "whose QoS disagrees with the storage does this in a compressed bag: decompress it and retry)"
-    )
-
-
-def _read_frames(
-    rec: tuple[Path, ...],
-    cams: dict[str, str],
-    window: tuple[int, int],
-    frame_index: dict[str, np.ndarray],
-    shapes: dict[str, tuple[int, ...]],
-    episode: int,
-    camera: str,
-    indices: Sequence[int],
-) -> Iterator[np.ndarray]:
-    """Decode the frames `indices` of `camera`: one pass over the episode's window of that topic."""
-    topic = cams[camera]
-    wanted = frame_index[camera][list(indices)]  # message ordinal within the window, non-decreasing
-    pos, n = 0, len(wanted)
-    if not n:
-        return
-    with open_log(rec) as log:
-        for ordinal, (_, _, raw) in enumerate(log.raw([topic], *window)):
-            if ordinal < wanted[pos]:
-                continue
-            img = _decode_frame(log, topic, raw, shapes[camera], episode, ordinal)
-            first = True
-            while pos < n and wanted[pos] == ordinal:
-                yield img if first else img.copy()
-                first = False
-                pos += 1
-            if pos == n:
-                return
-    raise IngestError(
-        f"camera has fewer messages than when the episode was read ({pos} of {n} frames)",
-        file=rec[0],
-        topic=topic,
-        episode=episode,
-    )
-
-
-def _decode_frame(log, topic: str, raw, shape: tuple[int, ...], episode: int, ordinal: int) -> np.ndarray:
-    """Decode one camera message, located (file, topic, episode, message index) on failure; the frame size
-    must stay the one the episode was read with."""
-    try:
-        img = decode_image_message(log.decode(topic, raw), topic=topic)
-    except IngestError as err:
-        raise err.located(file=log.name, episode=episode, index=ordinal) from None
-    if img.shape != shape:
-        raise IngestError(
-            f"frame size changes within the episode: {img.shape} after {shape}",
-            file=log.name,
-            topic=topic,
-            episode=episode,
-            index=ordinal,
-        )
-    return img
-
-
-def _read_frame_sets(
-    rec: tuple[Path, ...],
-    cams: dict[str, str],
-    window: tuple[int, int | None],
-    frame_index: dict[str, np.ndarray],
-    shapes: dict[str, tuple[int, ...]],
-    episode: int,
-    indices: Sequence[int],
-) -> Iterator[dict[str, np.ndarray]]:
-    """Every camera's frames `indices` in one time-ordered pass over the window (one open, one read of each
-    chunk); a camera ahead of the others is held only until the others catch up."""
-    n = len(indices)
-    if not n:
-        return
-    by_topic = {t: k for k, t in cams.items()}
-    wanted = {k: frame_index[k][list(indices)] for k in cams}
-    filled = dict.fromkeys(cams, 0)  # positions of `indices` decoded so far, per camera
-    seen = dict.fromkeys(cams, 0)  # messages of each camera passed so far (the ordinal of the next one)
-    ready: dict[str, deque] = {k: deque() for k in cams}
-    emitted = 0
-    with open_log(rec) as log:
-        for topic, _, raw in log.raw(list(cams.values()), *window):
-            key = by_topic[topic]
-            ordinal = seen[key]
-            seen[key] += 1
-            pos = filled[key]
-            if pos == n or wanted[key][pos] != ordinal:
-                continue
-            img = _decode_frame(log, topic, raw, shapes[key], episode, ordinal)
-            first = True
-            while pos < n and wanted[key][pos] == ordinal:
-                ready[key].append(img if first else img.copy())
-                first = False
-                pos += 1
-            filled[key] = pos
-            while all(ready[k] for k in cams):
-                yield {k: ready[k].popleft() for k in cams}
-                emitted += 1
-                if emitted == n:
-                    return
-    short = [cams[k] for k in cams if filled[k] < n]
-    raise IngestError(
-        f"cameras have fewer messages than when the episode was read: {short}", file=rec[0], episode=episode
     )

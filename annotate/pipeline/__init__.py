@@ -4,7 +4,8 @@
 config.py    AnnotateConfig (frozen) and the named presets ("tiny", "default")
 plan.py      which episodes a run does: --episodes START:STOP, --shard RANK/WORLD, what is already done
 dataset.py   the dataset a run reads (a LeRobot v3 root, or a bag/MCAP converted into DIR/dataset)
-steps.py     the Step protocol and the steps: subtasks -> grounding (boxes, masks) -> teacher tokens
+step.py      the Step protocol and the work item (the steps live in their stage folders)
+build.py     the models loaded and the list of steps: subtasks -> grounding (boxes, masks) -> teacher
 cache.py     step outputs on disk, keyed by (step, version, config hash) and the hash of their inputs
 annotator.py one episode through the steps: decoded frames in, store rows and object tokens out
 executors.py local (decode prefetched on a thread) and Ray Data (an actor pool, models loaded per actor)

@@ -16,13 +16,14 @@ from typing import Any
 import numpy as np
 
 from sam3d.annotate.pipeline.cache import StepCache
-from sam3d.annotate.pipeline.steps import KINDS, EpisodeWork, Step, step_key
+from sam3d.annotate.pipeline.step import KINDS, EpisodeWork, Step, step_key
+from sam3d.errors import FailedError
 from sam3d.schemas import codec
 from sam3d.schemas.fileio import atomic_write
 from sam3d.schemas.records import EpisodeSubtasks
 
 
-class AnnotateError(RuntimeError):
+class AnnotateError(FailedError, RuntimeError):
     """A step failed on an episode; the message names the episode (and frame / camera where known)."""
 
     exit_code = 1

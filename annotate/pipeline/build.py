@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from sam3d.annotate.pipeline.config import AnnotateConfig, ConfigError
-from sam3d.annotate.pipeline.steps import Grounding, Step, Subtasks, Teacher
+from sam3d.annotate.pipeline.step import Step
 from sam3d.schemas.manifest import StudentGrid, TokenMaskRule
 
 TINY_TEACHER_DIR = "teacher-tiny-random"
@@ -26,10 +26,11 @@ class ModelPaths:
 
 def model_paths(cfg: AnnotateConfig) -> ModelPaths:
     """Where each model comes from (building the tiny preset's models if asked and not there yet)."""
-    from sam3d.annotate.grounding.models import DEFAULT_DETECTOR, DEFAULT_SEGMENTER
+    from sam3d.annotate.grounding.detect import DEFAULT_DETECTOR
+    from sam3d.annotate.grounding.segment import DEFAULT_SEGMENTER
 
     if cfg.preset == "tiny":
-        from sam3d.annotate.grounding.models import build_tiny
+        from sam3d.annotate.grounding.tiny import build_tiny
 
         tiny = None
         if cfg.detector is None or cfg.segmenter is None:
@@ -66,13 +67,16 @@ def token_rule(cfg: AnnotateConfig) -> TokenMaskRule:
 
 
 def build_steps(cfg: AnnotateConfig, paths: ModelPaths, grid: StudentGrid = StudentGrid()) -> list[Step]:
-    """subtasks -> grounding -> teacher, models loaded on `cfg.device`."""
+    """The steps the pipeline runs, in order: subtasks -> grounding -> teacher, models loaded on
+    `cfg.device`."""
     # Our progress display is the one to watch; transformers' per-model "Loading weights" bars are noise.
     from transformers.utils import logging as hf_logging
 
-    from sam3d.annotate.grounding.models import load_detector, load_segmenter
+    from sam3d.annotate.grounding.detect import load_detector
+    from sam3d.annotate.grounding.segment import load_segmenter
     from sam3d.annotate.grounding.step import GroundingConfig, GroundingStep
-    from sam3d.annotate.subtasks.cli import SubtasksConfig, UsageError, build_decomposer
+    from sam3d.annotate.subtasks.config import SubtasksConfig, UsageError, build_decomposer
+    from sam3d.annotate.subtasks.step import SubtaskStep
     from sam3d.annotate.subtasks.temporal import AssignmentConfig
     from sam3d.annotate.teacher import TargetConfig, TeacherStep, load_teacher
     from sam3d.device import resolve_device
@@ -100,7 +104,7 @@ def build_steps(cfg: AnnotateConfig, paths: ModelPaths, grid: StudentGrid = Stud
         "openai": f"openai:{cfg.llm_model}",
         "local": f"local:{cfg.llm_model_path}",
     }[cfg.llm]
-    subtasks = Subtasks.make(decomposer, AssignmentConfig(), model_id)
+    subtasks = SubtaskStep(decomposer=decomposer, assignment=AssignmentConfig(), model_id=model_id)
 
     device = resolve_device(cfg.device)
     detector = load_detector(paths.detector, device=device, dtype=cfg.dtype, batch_size=cfg.batch_size)
@@ -112,7 +116,7 @@ def build_steps(cfg: AnnotateConfig, paths: ModelPaths, grid: StudentGrid = Stud
         token_mask=token_rule(cfg),
         grid=grid,
     )
-    grounding = Grounding(GroundingStep(detector=detector, segmenter=segmenter, config=gcfg))
+    grounding = GroundingStep(detector=detector, segmenter=segmenter, settings=gcfg)
 
     teacher_dtype = (
         None if cfg.dtype == "auto" else {"bf16": "bfloat16", "fp32": "float32"}.get(cfg.dtype, cfg.dtype)
@@ -121,4 +125,4 @@ def build_steps(cfg: AnnotateConfig, paths: ModelPaths, grid: StudentGrid = Stud
     tcfg = TargetConfig(
         input_mode=cfg.teacher_mode, projection=cfg.teacher_projection, batch_size=cfg.batch_size
     )
-    return [subtasks, grounding, Teacher(TeacherStep(teacher, tcfg, grid))]
+    return [subtasks, grounding, TeacherStep(teacher, tcfg, grid)]

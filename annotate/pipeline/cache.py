@@ -14,20 +14,15 @@ atomically; a missing, unreadable or foreign entry is a miss.
 
 from __future__ import annotations
 
-import hashlib
 import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from sam3d.schemas.fileio import atomic_write
+from sam3d.schemas.fileio import atomic_write, sha256_bytes
 from sam3d.schemas.layout import chunk_of
 
 DEFAULT_DIR = "step_cache"
-
-
-def digest(data: bytes) -> str:
-    return hashlib.sha256(data).hexdigest()
 
 
 def encode(obj: Any) -> bytes:
@@ -49,7 +44,7 @@ class StepCache:
     @staticmethod
     def input_hash(fingerprint: str, episode_index: int, upstream: dict[str, str]) -> str:
         blob = encode({"source": fingerprint, "episode": episode_index, "upstream": upstream})
-        return digest(blob)[:16]
+        return sha256_bytes(blob)[:16]
 
     def path(self, step_key: str, episode_index: int, input_hash: str) -> Path:
         return (
@@ -66,7 +61,7 @@ class StepCache:
             value, calls = data["value"], {str(k): int(v) for k, v in data["calls"].items()}
         except (OSError, ValueError, KeyError, TypeError, AttributeError):
             return None
-        return CacheEntry(value, calls, digest(encode(value)))
+        return CacheEntry(value, calls, sha256_bytes(encode(value)))
 
     def prepare(
         self, step_key: str, episode_index: int, input_hash: str, value: Any, calls: dict[str, int]
@@ -76,7 +71,7 @@ class StepCache:
         blob = encode(value)
         # == encode({"calls": calls, "value": value}) (keys sorted), without encoding the value twice
         data = b'{"calls":' + encode(calls) + b',"value":' + blob + b"}\n"
-        return self.path(step_key, episode_index, input_hash), data, digest(blob)
+        return self.path(step_key, episode_index, input_hash), data, sha256_bytes(blob)
 
     def put(
         self, step_key: str, episode_index: int, input_hash: str, value: Any, calls: dict[str, int]

@@ -15,13 +15,20 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+from sam3d.annotate.grounding.track import GroundingConfig
 from sam3d.annotate.pipeline.plan import EpisodeRange, Shard
+from sam3d.annotate.subtasks.config import Backend, SubtasksConfig
+from sam3d.errors import UserError
 from sam3d.schemas.fileio import cache_root
+from sam3d.schemas.manifest import TokenMaskRule
 
 PRESETS = ("tiny", "default")
+Executor = Literal["local", "ray"]
+TeacherMode = Literal["full", "crop"]  # the whole frame, or SAM 3D's 1.2x mask-box crop
+TokenDtype = Literal["float16", "float32", "int8"]
 
 
-class ConfigError(ValueError):
+class ConfigError(UserError, ValueError):
     """A bad option value; the message names the option."""
 
 
@@ -38,7 +45,7 @@ class AnnotateConfig:
     preset: str = "default"
     episodes: EpisodeRange = EpisodeRange()
     shard: Shard = Shard()
-    executor: Literal["local", "ray"] = "local"
+    executor: Executor = "local"
     workers: int = 1  # Ray actors (one model copy each); one per GPU on a GPU node
     gpus_per_worker: float = 0.0  # Ray: GPUs each actor reserves (1 on a GPU node)
     overwrite: bool = False
@@ -50,27 +57,27 @@ class AnnotateConfig:
     dtype: str = "auto"
     cameras: tuple[str, ...] | None = None  # default: every camera of the dataset, in its order
     progress: bool = True
-    # subtasks
-    llm: Literal["rules", "openai", "local"] = "rules"
-    llm_model: str | None = None  # openai: the served model name
-    llm_url: str = "http://127.0.0.1:8000/v1"
-    llm_model_path: Path | None = None  # local: a transformers causal LM folder
-    llm_fallback: bool = False  # an LLM that fails validation falls back to the rules (recorded)
+    # subtasks: SubtasksConfig's backend, url, model, model_path and fallback
+    llm: Backend = SubtasksConfig.backend
+    llm_model: str | None = SubtasksConfig.model  # openai: the served model name
+    llm_url: str = SubtasksConfig.url
+    llm_model_path: Path | None = SubtasksConfig.model_path  # local: a transformers causal LM folder
+    llm_fallback: bool = SubtasksConfig.fallback  # an LLM that fails validation falls back to the rules
     # grounding
     detector: str | None = None  # hub id or folder; None: the preset's
     segmenter: str | None = None
-    box_threshold: float = 0.35
-    text_threshold: float = 0.25
-    redetect_every: int = 25
+    box_threshold: float = GroundingConfig.box_threshold
+    text_threshold: float = GroundingConfig.text_threshold
+    redetect_every: int = GroundingConfig.redetect_every
     batch_size: int = 16
     # token masks
-    tau: float = 0.5
-    dilation: int = 0
+    tau: float = TokenMaskRule.model_fields["tau"].default
+    dilation: int = TokenMaskRule.model_fields["dilation"].default
     # teacher
     teacher: str | None = None  # converted SAM 3D teacher folder (or a DINOv2 one); None: the preset's
-    teacher_mode: Literal["full", "crop"] = "full"
+    teacher_mode: TeacherMode = "full"
     teacher_projection: bool = False
-    token_dtype: Literal["float16", "float32", "int8"] = "float16"
+    token_dtype: TokenDtype = "float16"
     extra: dict[str, Any] = field(default_factory=dict)  # forward-compatible knobs, recorded verbatim
 
     def __post_init__(self) -> None:

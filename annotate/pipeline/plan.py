@@ -6,8 +6,10 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
+from sam3d.errors import UserError
 
-class PlanError(ValueError):
+
+class PlanError(UserError, ValueError):
     """A bad --episodes or --shard value; the message says what was given and what is expected."""
 
 

@@ -12,6 +12,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import pickle
 import shutil
@@ -30,6 +31,7 @@ from sam3d.annotate.pipeline.summary import (
     format_summary,
     record_path,
 )
+from sam3d.errors import UserError
 from sam3d.schemas import layout
 from sam3d.schemas.fileio import atomic_write
 from sam3d.schemas.manifest import Manifest, StudentGrid, TokenPackSpec
@@ -48,7 +50,7 @@ WORKING = {
 STORE_FILES = {layout.MANIFEST, layout.JOURNAL, "subtasks", "frames", "tokens"}
 
 
-class OutputError(ValueError):
+class OutputError(UserError, ValueError):
     """The output folder cannot take this run (not a store, another run's settings); says what to do."""
 
 
@@ -126,6 +128,7 @@ def _open_writer(out: Path, manifest: Manifest) -> StoreWriter:
 
 def run(cfg: AnnotateConfig, echo=print) -> dict[str, Any]:
     """Annotate `cfg.dataset` into `cfg.out`; returns the summary (or, with dry_run, the estimate)."""
+    started = time.time()
     out = Path(cfg.out)
     _check_out(out, cfg.overwrite)
     root, repo_id, kind, ds_root = ensure_lerobot(
@@ -223,7 +226,7 @@ def run(cfg: AnnotateConfig, echo=print) -> dict[str, Any]:
             )
             run_local(annotator, view.episodes_of, todo, on_start, bg.submit)
 
-    return finish(cfg, out, selection, planned, totals, echo)
+    return finish(cfg, out, selection, planned, totals, echo, started)
 
 
 class BackgroundWriter:
@@ -267,9 +270,15 @@ class BackgroundWriter:
 
 
 def finish(
-    cfg: AnnotateConfig, out: Path, selection: list[int], planned: list[int], totals: RunTotals, echo
+    cfg: AnnotateConfig,
+    out: Path,
+    selection: list[int],
+    planned: list[int],
+    totals: RunTotals,
+    echo,
+    started: float | None = None,
 ) -> dict:
-    """Canonical journal (when complete), verify, summary."""
+    """Canonical journal (when complete), verify, summary. `started`: when this run began (`time.time()`)."""
     from sam3d.schemas.store import done_episodes, read_journal
     from sam3d.schemas.verify import verify_store
 
@@ -279,6 +288,8 @@ def finish(
             for tmp in out.rglob("*" + layout.TMP_SUFFIX):
                 if "step_cache" not in tmp.parts:
                     tmp.unlink(missing_ok=True)
+            if started is not None:
+                _clear_cache_leftovers(Path(cfg.step_cache_dir), started)
     report = verify_store(out)
     for p in report.problems:
         echo(str(p))
@@ -296,6 +307,16 @@ def finish(
     verdict = {0: "complete", 3: "incomplete (resumable)", 1: "CORRUPT"}[report.exit_code]
     echo(f"sam3d verify {out}: {verdict} ({report.episodes_done}/{report.episodes_planned} episodes)")
     return summary
+
+
+def _clear_cache_leftovers(cache: Path, started: float) -> None:
+    """Remove the temporary files a killed run left in the step cache. Their names are unique (several
+    stores sharing a cache may write one entry at once), so a resume never writes over them. Only files
+    last written before this run began go: a write in flight elsewhere is milliseconds old."""
+    for tmp in cache.rglob("*" + layout.TMP_SUFFIX):
+        with contextlib.suppress(OSError):  # gone already: its writer renamed it, or another run removed it
+            if tmp.stat().st_mtime < started:
+                tmp.unlink()
 
 
 def _measured_density(out: Path) -> tuple[float, float]:

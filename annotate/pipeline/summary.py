@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from sam3d.annotate.pipeline.steps import KINDS
+from sam3d.annotate.pipeline.step import KINDS
 from sam3d.schemas.layout import chunk_of
 
 RECORDS_DIR = "annotate"

@@ -4,7 +4,7 @@ an episode assigned to one of them.
     from sam3d.annotate.subtasks import SubtaskStep, LLMDecomposer, OpenAIChatBackend
     step = SubtaskStep()                                    # rules + gripper events, the defaults
     step = SubtaskStep(decomposer=LLMDecomposer(OpenAIChatBackend(base_url=..., model=...), fallback=True))
-    record = step.run(episode)                              # -> schemas.records.EpisodeSubtasks
+    record = step.subtasks(episode)                         # -> schemas.records.EpisodeSubtasks
 """
 
 from sam3d.annotate.subtasks.backends import BackendError, Completion, LocalCausalLMBackend, OpenAIChatBackend

@@ -15,6 +15,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
+from sam3d.errors import FailedError
+
 log = logging.getLogger(__name__)
 
 # Statuses worth retrying: rate limited, server overloaded or restarting. Anything else (400 bad request,
@@ -22,7 +24,7 @@ log = logging.getLogger(__name__)
 RETRY_STATUSES = {408, 409, 429, 500, 502, 503, 504}
 
 
-class BackendError(RuntimeError):
+class BackendError(FailedError, RuntimeError):
     """The backend could not produce an answer (endpoint unreachable, refused, or the model failed)."""
 
 

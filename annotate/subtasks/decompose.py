@@ -21,13 +21,14 @@ from sam3d.annotate.subtasks.output import (
 )
 from sam3d.annotate.subtasks.prompt import Prompt, load_prompt
 from sam3d.annotate.subtasks.rules import RULES_VERSION, RuleParseError, decompose_rules
+from sam3d.errors import FailedError
 from sam3d.schemas.fileio import atomic_write_json
 from sam3d.schemas.records import SubtaskSpec
 
 log = logging.getLogger(__name__)
 
 
-class DecompositionError(RuntimeError):
+class DecompositionError(FailedError, RuntimeError):
     """No valid decomposition of an instruction (the message says which instruction, backend and why)."""
 
 

@@ -19,11 +19,12 @@ from typing import Any
 
 import numpy as np
 
+from sam3d.errors import UserError
 from sam3d.schemas.fileio import atomic_write
 from sam3d.schemas.records import EpisodeSubtasks
 
 
-class LanguageWriteError(ValueError):
+class LanguageWriteError(UserError, ValueError):
     """The subtasks do not fit the dataset (unknown episode, wrong length) or lerobot's validator refused them."""
 
 

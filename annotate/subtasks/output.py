@@ -9,7 +9,7 @@ from typing import Any
 
 import jsonschema
 
-from sam3d.annotate.subtasks.rules import DETERMINERS, TOKEN_RE, clean_phrase, singular
+from sam3d.annotate.subtasks.phrases import DETERMINERS, TOKEN_RE, clean_phrase, singular
 from sam3d.schemas.records import SubtaskSpec
 
 DEFAULT_MAX_SUBTASKS = 8

@@ -10,6 +10,9 @@ Target = the object the gripper manipulates, without location qualifiers ("black
 next to the plate"; the qualifier stays in the subtask text). Destination = the receptacle, surface or
 reference object it ends at, or None for a direction ("to the left"), a source ("from the table") or a
 verb that places nothing (open, close, turn on).
+
+The words the rules know (verbs, particles, prepositions, directions) and the phrase normalisation are in
+`phrases.py`; this module is the grammar over them.
 """
 
 from __future__ import annotations
@@ -17,6 +20,27 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass, field
 
+from sam3d.annotate.subtasks.phrases import (
+    ACT_VERBS,
+    CLAUSE_STOPS,
+    DETERMINERS,
+    DIRECTION_WORDS,
+    FILLERS,
+    GRASP_VERBS,
+    INDIRECT_OBJECTS,
+    MOTION_PREPS,
+    PHRASAL,
+    PRONOUNS,
+    RELATIVE_MARKERS,
+    TOKEN_RE,
+    TOOL_VERBS,
+    TRAILING_PARTICLES,
+    VERBS,
+    clean_phrase,
+    is_direction,
+    match_prep,
+    singular,
+)
 from sam3d.schemas.records import SubtaskSpec
 
 RULES_VERSION = "1"
@@ -24,172 +48,6 @@ RULES_VERSION = "1"
 
 class RuleParseError(ValueError):
     """The instruction has no phrasing the rules understand (no object, or an unresolved pronoun)."""
-
-
-# --- vocabulary -------------------------------------------------------------------------------------
-
-
-def _words(text: str) -> set[str]:
-    return set(text.split())
-
-
-GRASP_VERBS = _words("pick grab grasp take lift hold raise get fetch remove unstack retrieve collect seize")
-# Verbs that act on an object in place: prepositional phrases after them qualify, never place.
-ACT_VERBS = _words(
-    """
-    open close shut turn switch press toggle rotate flip fold unfold twist knock tip wipe clean sweep
-    scrub stir use unplug uncover tilt spin squeeze unzip zip pour shake erase dust brush tap hit touch
-    point wave unscrew screw lock unlock start stop activate
-    """
-)
-# Verbs that move the object somewhere: their (first) destination phrase is the destination.
-PLACE_VERBS = _words(
-    """
-    put place move stack set drop insert hang push pull slide transfer bring lay throw toss carry drag
-    return position rest relocate shift deposit load stand lean plug cover arrange rearrange hand give
-    sort store fit dump empty fill nudge poke roll swap replace
-    """
-)
-VERBS = GRASP_VERBS | ACT_VERBS | PLACE_VERBS
-# Verbs whose "with" phrase names the held tool: "wipe the table with the towel" holds the towel.
-TOOL_VERBS = _words("wipe clean sweep scrub stir dust brush scoop hit tap cover")
-
-PHRASAL = {
-    tuple(p.split())
-    for p in """
-    pick up, pick out, put down, set down, lift up, turn on, turn off, switch on, switch off, take out,
-    pull out, put away, put back, knock over, tip over, turn over, push down, pull up, pull open, push
-    open, push close, push shut, lay down, place down, hand over
-    """.replace("\n", " ").split(", ")
-}
-# Words that can end a clause as the second half of a phrasal verb: "turn the stove on".
-TRAILING_PARTICLES = _words("on off up down over out away open")
-
-FILLERS = _words(
-    """
-    please now first firstly next then finally lastly also and robot kindly afterwards after that can
-    you could would go try to just carefully gently slowly quickly immediately
-    """
-)
-
-DETERMINERS = _words(
-    """
-    the a an some both its their your my our his her one other another all each every two three any
-    """
-)
-PRONOUNS = _words("it them this that these those one")
-# Words that describe a direction or region rather than an object.
-DIRECTION_WORDS = _words(
-    """
-    left right front back side sides top bottom center centre middle up down forward forwards backward
-    backwards upright upside clockwise counterclockwise anticlockwise counter away aside half edge
-    corner far near rear degrees degree ninety 90 180 slightly bit little more further open closed shut
-    flat over around out halfway all way horizontally vertically straight upwards downwards upward
-    downward sideways leftward leftwards rightward rightwards inward inwards outward outwards somewhat
-    gently slowly carefully quickly again please
-    """
-)
-# A reduced relative clause inside an object ends the detector phrase: "the pink block lying in the drawer".
-RELATIVE_MARKERS = _words(
-    """
-    lying sitting standing resting located placed positioned kept found that which who currently already
-    """
-)
-# An indirect object after "hand"/"give"/"bring": "hand me the apple".
-INDIRECT_OBJECTS = _words("me us him her")
-
-# Prepositions, longest first. Class: source (never a destination), tool, relation (a reference object
-# the destination is relative to), place (a receptacle or surface).
-_PREPS: list[tuple[tuple[str, ...], str]] = sorted(
-    [
-        (tuple(p.split()), cls)
-        for cls, ps in {
-            "source": ["from", "off", "off of", "out of", "away from"],
-            "tool": ["with", "using"],
-            "relation": [
-                "to the left of",
-                "to the right of",
-                "to the front of",
-                "to the back of",
-                "to the side of",
-                "to the left side of",
-                "to the right side of",
-                "on the left of",
-                "on the right of",
-                "on the left side of",
-                "on the right side of",
-                "at the left of",
-                "at the right of",
-                "left of",
-                "right of",
-                "in front of",
-                "in back of",
-                "behind",
-                "next to",
-                "close to",
-                "beside",
-                "besides",
-                "near",
-                "nearby",
-                "by",
-                "between",
-                "in between",
-                "under",
-                "underneath",
-                "below",
-                "beneath",
-                "above",
-                "over",
-                "against",
-                "along",
-                "around",
-                "across",
-                "alongside",
-                "toward",
-                "towards",
-                "in the direction of",
-            ],
-            "place": [
-                "in",
-                "into",
-                "inside",
-                "inside of",
-                "on",
-                "onto",
-                "on to",
-                "upon",
-                "on top of",
-                "at the top of",
-                "on the top of",
-                "atop",
-                "to",
-                "at",
-                "within",
-                "through",
-                "in to",
-            ],
-        }.items()
-        for p in ps
-    ],
-    key=lambda pc: -len(pc[0]),
-)
-_MOTION_PREPS = {("into",), ("onto",), ("on", "to"), ("in", "to"), ("to",), ("toward",), ("towards",)}
-_STOP_AFTER = {"so", "until", "without", "while", "before", "when", "because", "if", "unless", "as"}
-TOKEN_RE = re.compile(r"[a-z0-9]+(?:['\-][a-z0-9]+)*|[,;.:!?]")
-
-
-def _match_prep(tokens: list[str], i: int) -> tuple[tuple[str, ...], str] | None:
-    for words, cls in _PREPS:
-        if tuple(tokens[i : i + len(words)]) == words:
-            return words, cls
-    return None
-
-
-def _is_verb_start(tokens: list[str], i: int) -> bool:
-    """Does a new clause start at `tokens[i]` (after a conjunction)? Skips fillers like "then"."""
-    while i < len(tokens) and tokens[i] in {"then", "also", "finally", "next", "please", "now", "go"}:
-        i += 1
-    return i < len(tokens) and tokens[i] in VERBS
 
 
 # --- data -------------------------------------------------------------------------------------------
@@ -216,7 +74,7 @@ class _Clause:
 
     @property
     def kind(self) -> str:
-        if self.head in GRASP_VERBS and not any(p.prep in _MOTION_PREPS for p in self.phrases):
+        if self.head in GRASP_VERBS and not any(p.prep in MOTION_PREPS for p in self.phrases):
             return "grasp"
         if self.head in ACT_VERBS:
             return "act"
@@ -231,40 +89,14 @@ class _Item:
     kind: str  # the clause kind that produced it ("grasp" items can absorb a following "place it")
 
 
-# --- phrase cleaning ----------------------------------------------------------------------------------
-
-
-def clean_phrase(words: list[str] | str) -> str:
-    """A detector phrase: lowercase, no leading determiners, no trailing direction words."""
-    ws = words.split() if isinstance(words, str) else list(words)
-    ws = [w for w in ws if w not in {",", ";", ".", ":", "!", "?"}]
-    while ws and ws[0] in DETERMINERS:
-        ws = ws[1:]
-    # "the door all the way": trailing adverbials, possibly with determiners inside them.
-    while len(ws) > 1 and (ws[-1] in DIRECTION_WORDS or ws[-1] in DETERMINERS):
-        ws = ws[:-1]
-    return " ".join(ws)
-
-
-def _is_direction(words: list[str]) -> bool:
-    content = [w for w in words if w not in DETERMINERS and w not in {"of", "the", "side"}]
-    return not content or all(w in DIRECTION_WORDS for w in content)
-
-
-def singular(word: str) -> str:
-    irregular = {"knives": "knife", "leaves": "leaf", "loaves": "loaf", "mice": "mouse", "feet": "foot"}
-    if word in irregular:
-        return irregular[word]
-    if word.endswith("ies") and len(word) > 4:
-        return word[:-3] + "y"
-    if re.search(r"(ch|sh|ss|x|z)es$", word) or word.endswith("oes"):
-        return word[:-2]
-    if word.endswith("s") and not word.endswith("ss") and len(word) > 2:
-        return word[:-1]
-    return word
-
-
 # --- parsing ------------------------------------------------------------------------------------------
+
+
+def _is_verb_start(tokens: list[str], i: int) -> bool:
+    """Does a new clause start at `tokens[i]` (after a conjunction)? Skips fillers like "then"."""
+    while i < len(tokens) and tokens[i] in {"then", "also", "finally", "next", "please", "now", "go"}:
+        i += 1
+    return i < len(tokens) and tokens[i] in VERBS
 
 
 def _split_clauses(tokens: list[str]) -> list[list[str]]:
@@ -325,7 +157,7 @@ def _parse_clause(tokens: list[str]) -> _Clause:
     tail: list[str] = []
     for j, w in enumerate(rest):
         # A purpose clause ("to open the drawer") or an adverbial clause ends the parse.
-        if (w == "to" and j + 1 < len(rest) and rest[j + 1] in VERBS) or w in _STOP_AFTER:
+        if (w == "to" and j + 1 < len(rest) and rest[j + 1] in VERBS) or w in CLAUSE_STOPS:
             tail = rest[j:]
             rest = rest[:j]
             break
@@ -335,7 +167,7 @@ def _parse_clause(tokens: list[str]) -> _Clause:
     j = 0
     current = obj
     while j < len(rest):
-        m = _match_prep(rest, j)
+        m = match_prep(rest, j)
         # "of" is no preposition here: "the bottom drawer of the cabinet" is one object.
         if m is not None:
             words, cls = m
@@ -368,17 +200,8 @@ def _parse_clause(tokens: list[str]) -> _Clause:
         if p.words in (["there"], ["here"]):
             p.words = []
             dest_pronoun = True
-    return _Clause(
-        verb=verb,
-        head=head,
-        obj=obj,
-        phrases=phrases,
-        tail=tail,
-        trailing=trailing,
-        dest_pronoun=dest_pronoun,
-        qualifier=qualifier,
-        shown=indirect + obj,
-    )
+    # The locals are named and ordered as the fields.
+    return _Clause(verb, head, obj, phrases, tail, trailing, dest_pronoun, qualifier, shown=indirect + obj)
 
 
 def _split_objects(obj: list[str]) -> tuple[list[list[str]], bool]:
@@ -411,7 +234,7 @@ def _destination(clause: _Clause) -> tuple[list[str] | None, bool]:
     if clause.kind in {"act", "grasp"} and clause.head not in TOOL_VERBS:
         # Act and bare-grasp verbs place nothing, except an explicit motion ("take the cup to the sink").
         for p in clause.phrases:
-            if p.prep in _MOTION_PREPS and clause.kind != "act":
+            if p.prep in MOTION_PREPS and clause.kind != "act":
                 return (p.words, False) if p.words else (None, True)
         return None, False
     candidates = [p for p in clause.phrases if p.cls in {"place", "relation"}]
@@ -422,7 +245,7 @@ def _destination(clause: _Clause) -> tuple[list[str] | None, bool]:
             return None, False
         if p.words[0] in {"it", "them"} and len(p.words) == 1:
             return None, True
-        if not _is_direction(p.words):
+        if not is_direction(p.words):
             return p.words, False
     if clause.dest_pronoun:
         return None, True
@@ -474,7 +297,7 @@ def decompose_rules(instruction: str) -> list[SubtaskSpec]:
                 (
                     clean_phrase(p.words)
                     for p in clause.phrases
-                    if p.cls == "place" and p.words and not _is_direction(p.words)
+                    if p.cls == "place" and p.words and not is_direction(p.words)
                 ),
                 None,
             )

@@ -1,23 +1,31 @@
-"""The subtasks annotation step: an episode in, its `EpisodeSubtasks` record out."""
+"""The subtasks annotation step: an episode in, its `EpisodeSubtasks` record out.
+
+`SubtaskStep.subtasks(episode)` is the step on its own (the `sam3d subtasks` command, tests);
+`run(work)` is the same over the pipeline's work item, counting the LLM answers it asked for.
+"""
 
 from __future__ import annotations
 
 import dataclasses
 import threading
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, Protocol
 
 import numpy as np
 
+from sam3d.annotate.pipeline.step import EpisodeWork, StepOutput, step_record
 from sam3d.annotate.subtasks.decompose import Decomposer, Decomposition, RuleDecomposer
 from sam3d.annotate.subtasks.temporal import (
     Assignment,
     AssignmentConfig,
     assign_frames,
+    gripper_channel,
     tile_spans,
     to_subtasks,
 )
+from sam3d.schemas.manifest import StepRecord
 from sam3d.schemas.records import EpisodeSubtasks, Subtask
 
 
@@ -64,15 +72,8 @@ def gripper_index(names: Sequence[str] | None, default: int = -1) -> int:
 def _gripper_channel(
     arr: np.ndarray | None, names: Sequence[str] | None, config: AssignmentConfig
 ) -> np.ndarray | None:
-    if arr is None:
-        return None
-    a = np.asarray(arr)
-    if a.ndim == 1:
-        return a
-    if a.ndim != 2 or a.shape[1] == 0:
-        return None
     idx = config.gripper_index if config.gripper_index is not None else gripper_index(names)
-    return a[:, idx]
+    return gripper_channel(arr, idx)
 
 
 @dataclass(frozen=True)
@@ -84,9 +85,14 @@ class SubtaskStep:
     """
 
     name: ClassVar[str] = "subtasks"
-    version: ClassVar[str] = "1"
+    # "1+1": the pipeline's step version and the stage's, as stores and step caches recorded them while
+    # they were two classes.
+    version: ClassVar[str] = "1+1"
+    needs: ClassVar[tuple[str, ...]] = ()
+    cached: ClassVar[bool] = True
     decomposer: Decomposer = field(default_factory=RuleDecomposer)
     assignment: AssignmentConfig = field(default_factory=AssignmentConfig)
+    model_id: str = "rules"  # the manifest's model id: "rules", "openai:MODEL", "local:PATH"
     _memo: dict[str, Decomposition] = field(default_factory=dict, init=False, repr=False, compare=False)
     _lock: threading.Lock = field(default_factory=threading.Lock, init=False, repr=False, compare=False)
 
@@ -103,17 +109,40 @@ class SubtaskStep:
         """The step's settings, as recorded in the manifest's StepRecord."""
         return {"decomposer": self.decomposer.describe(), "assignment": dataclasses.asdict(self.assignment)}
 
+    def record(self) -> StepRecord:
+        return step_record(self, [self.model_id])
+
     def decompose(self, instruction: str) -> Decomposition:
+        return self._decompose(instruction)[0]
+
+    def _decompose(self, instruction: str) -> tuple[Decomposition, int]:
+        """(the decomposition, LLM answers asked for it: none when memoised or answered from the disk
+        cache)."""
         key = instruction.strip()
         with self._lock:
             hit = self._memo.get(key)
-        if hit is None:
-            hit = self.decomposer.decompose(key)
-            with self._lock:
-                self._memo[key] = hit
-        return hit
+        if hit is not None:
+            return hit, 0
+        hit = self.decomposer.decompose(key)
+        with self._lock:
+            self._memo[key] = hit
+        return hit, 0 if hit.cached else len(hit.attempts)
 
-    def run(self, episode: SubtaskEpisode) -> EpisodeSubtasks:
+    def subtasks(self, episode: SubtaskEpisode) -> EpisodeSubtasks:
+        return self._subtasks(episode)[0]
+
+    def run(self, work: EpisodeWork) -> StepOutput:
+        t0 = time.perf_counter()
+        value, answers = self._subtasks(work.episode)
+        return StepOutput(value, {"llm": answers}, {"llm": time.perf_counter() - t0})
+
+    def dump(self, value: EpisodeSubtasks) -> Any:
+        return value.model_dump(mode="json")
+
+    def load(self, obj: Any) -> EpisodeSubtasks:
+        return EpisodeSubtasks.model_validate(obj)
+
+    def _subtasks(self, episode: SubtaskEpisode) -> tuple[EpisodeSubtasks, int]:
         length = int(episode.length)
         if length < 1:
             raise ValueError(f"episode {episode.episode_index} has no frames")
@@ -125,7 +154,7 @@ class SubtaskStep:
         spans = [s for s in (getattr(episode, "spans", None) or ()) if getattr(s, "text", "").strip()]
         if len(spans) >= 2:
             return self._from_spans(episode, spans, state, action)
-        d = self.decompose(episode.instruction)
+        d, answers = self._decompose(episode.instruction)
         specs = list(d.subtasks)
         notes = [d.note] if d.note else []
         if len(specs) > length:
@@ -134,7 +163,7 @@ class SubtaskStep:
         a = assign_frames(len(specs), length, state=state, action=action, config=cfg)
         if a.note:
             notes.append(a.note)
-        return EpisodeSubtasks(
+        record = EpisodeSubtasks(
             episode_index=episode.episode_index,
             instruction=episode.instruction,
             length=length,
@@ -143,8 +172,9 @@ class SubtaskStep:
             assignment=a.method,
             note="; ".join(notes) or None,
         )
+        return record, answers
 
-    def _from_spans(self, episode: SubtaskEpisode, spans: list, state, action) -> EpisodeSubtasks:
+    def _from_spans(self, episode: SubtaskEpisode, spans: list, state, action) -> tuple[EpisodeSubtasks, int]:
         length = int(episode.length)
         ordered = sorted(spans, key=lambda s: int(s.start))
         tiled = tile_spans([(int(s.start), int(s.end)) for s in ordered], length)
@@ -153,9 +183,10 @@ class SubtaskStep:
         for i, s in enumerate(ordered):
             texts.setdefault(0 if i == 0 else min(max(0, int(s.start)), length - 1), s.text)
         subtasks: list[Subtask] = []
-        backends, notes = [], []
+        backends, notes, answers = [], [], 0
         for start, end in tiled:
-            d = self.decompose(texts[start])
+            d, asked = self._decompose(texts[start])
+            answers += asked
             backends.append(d.backend)
             if d.note:
                 notes.append(d.note)
@@ -173,7 +204,7 @@ class SubtaskStep:
             shifted = Assignment(tuple((a + start, b + start) for a, b in inner.spans), inner.method)
             subtasks.extend(to_subtasks(list(d.subtasks)[:n], shifted))
         backend = next((b for b in backends if b.endswith("+rules-fallback")), backends[0])
-        return EpisodeSubtasks(
+        record = EpisodeSubtasks(
             episode_index=episode.episode_index,
             instruction=episode.instruction,
             length=length,
@@ -182,3 +213,4 @@ class SubtaskStep:
             assignment="dataset_spans",
             note="; ".join(notes) or None,
         )
+        return record, answers

@@ -166,8 +166,9 @@ def tile_spans(spans: Sequence[tuple[int, int]], length: int) -> list[tuple[int,
     return list(zip(starts, ends, strict=True))
 
 
-def _channel(arr: np.ndarray | None, index: int | None) -> np.ndarray | None:
-    index = -1 if index is None else index
+def gripper_channel(arr: np.ndarray | None, index: int | None = None) -> np.ndarray | None:
+    """The gripper channel `(T,)` of a `(T,)` channel or a `(T, D)` state/action (dimension `index`, None:
+    the last); None when there is no array or it has no dimension to take."""
     if arr is None:
         return None
     a = np.asarray(arr)
@@ -175,7 +176,7 @@ def _channel(arr: np.ndarray | None, index: int | None) -> np.ndarray | None:
         return a
     if a.ndim != 2 or a.shape[1] == 0:
         return None
-    return a[:, index]
+    return a[:, -1 if index is None else index]
 
 
 def assign_frames(
@@ -212,7 +213,7 @@ def assign_frames(
     tried: list[str] = []
     for name in sources:
         raw = action if name == "action" else state
-        sig = _channel(raw, config.gripper_index)
+        sig = gripper_channel(raw, config.gripper_index)
         if sig is None:
             tried.append(f"no {name}")
             continue

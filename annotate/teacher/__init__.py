@@ -4,7 +4,8 @@ Public API (what the annotate pipeline uses):
     load_teacher(path, device, dtype) -> Teacher
     Teacher.targets(frames, token_masks, grid, TargetConfig(...), masks=None) -> TeacherTargets
     Teacher.spec(config) -> schemas.manifest.TeacherSpec
-    TeacherStep(teacher, config, grid).run(episode, token_masks, masks) -> EpisodeTargets
+    TeacherStep(teacher, config, grid).targets(episode, token_masks, masks) -> EpisodeTargets
+    TeacherStep(...).run(work) -> StepOutput (the pipeline's step, `sam3d.annotate.pipeline.step`)
     convert_checkpoint(ss_generator.ckpt, out, trust_pickle=True) / write_random_teacher(out, "tiny")
 
 Names resolve lazily, so importing the package (e.g. for the CLI) does not import torch.
@@ -25,12 +26,13 @@ _EXPORTS = {
     "resampling": "geometry",
     "EpisodeTargets": "step",
     "TeacherStep": "step",
+    "TeacherTokens": "step",
     "TargetConfig": "teacher",
     "Teacher": "teacher",
     "TeacherInputError": "teacher",
     "TeacherTargets": "teacher",
     "load_teacher": "teacher",
-    "TeacherError": "weights",
+    "TeacherError": "checkpoint",
     "convert_checkpoint": "weights",
     "load_teacher_model": "weights",
     "write_random_teacher": "weights",

@@ -14,12 +14,15 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass
-from enum import StrEnum
 from pathlib import Path
+from typing import Annotated, Literal
 
 import typer
 
-EXIT_BAD_INPUT = 2
+from sam3d.shell import user_errors
+
+Source = Literal["sam3d", "dinov2"]  # SAM 3D's ss_generator checkpoint, or public DINOv2-reg weights
+Preset = Literal["vit-l", "tiny"]  # sam3d.annotate.teacher.arch.PRESETS
 
 app = typer.Typer(
     add_completion=False,
@@ -27,16 +30,6 @@ app = typer.Typer(
     help="SAM 3D teacher: convert SAM 3D's ss_generator.ckpt (or public DINOv2 weights) into a strict "
     "safetensors teacher folder, make a random one, inspect one.",
 )
-
-
-class Source(StrEnum):
-    sam3d = "sam3d"
-    dinov2 = "dinov2"
-
-
-class Preset(StrEnum):
-    vit_l = "vit-l"
-    tiny = "tiny"
 
 
 @app.callback()
@@ -48,10 +41,10 @@ def _teacher() -> None:
 class ConvertConfig:
     checkpoint: Path
     out: Path
-    source: str = "sam3d"
+    source: Source = "sam3d"
     trust_pickle: bool = False
     projection: bool = True
-    preset: str | None = None
+    preset: Preset | None = None
     num_heads: int | None = None
     name: str | None = None
     overwrite: bool = False
@@ -60,10 +53,17 @@ class ConvertConfig:
 @dataclass(frozen=True)
 class InitConfig:
     out: Path
-    preset: str = "tiny"
+    preset: Preset = "tiny"
     seed: int = 0
     projection: bool = True
     overwrite: bool = False
+
+
+# Options both `convert` and `init` take.
+OutDir = Annotated[
+    Path, typer.Option("--out", "-o", help="Teacher folder to write (teacher.safetensors + teacher.json).")
+]
+Overwrite = Annotated[bool, typer.Option("--overwrite", help="Replace an existing teacher folder.")]
 
 
 def run_convert(config: ConvertConfig) -> Path:
@@ -106,68 +106,54 @@ def describe(path: Path) -> dict:
     }
 
 
-def _fail(err: Exception) -> None:
-    typer.echo(f"error: {err}", err=True)
-    raise typer.Exit(EXIT_BAD_INPUT)
-
-
 @app.command("convert")
 def convert_cmd(
-    checkpoint: Path = typer.Argument(
-        ...,
-        help="SAM 3D's ss_generator.ckpt (a Lightning pickle) or the same tensors as .safetensors; with "
-        "--source dinov2, a public DINOv2-reg checkpoint (torch hub .pth or timm model.safetensors).",
-    ),
-    out: Path = typer.Option(
-        ..., "--out", "-o", help="Teacher folder to write (teacher.safetensors + teacher.json)."
-    ),
-    trust_pickle: bool = typer.Option(
-        False,
-        "--trust-pickle",
-        help="Allow opening a pickle (.ckpt/.pth). Unpickling can run arbitrary code: pass this only for a file "
-        "from a source you trust (facebook/sam-3d-objects). The output is safetensors, so this happens once.",
-    ),
-    source: Source = typer.Option(
-        Source.sam3d, "--source", help="Checkpoint kind: sam3d (ss_generator) or dinov2."
-    ),
-    projection: bool = typer.Option(
-        True,
-        "--projection/--no-projection",
-        help="Keep SAM 3D's learned projection (projection_nets.0) and index embedding (idx_emb) as separate "
-        "tensors, so targets can be made with or without them.",
-    ),
-    preset: Preset | None = typer.Option(
-        None,
-        "--preset",
-        help="Architecture the checkpoint must match (vit-l: timm vit_large_patch14_reg4_dinov2 at 518 px). "
-        "Default: read from the tensor shapes, with DINOv2's 64-wide attention heads.",
-    ),
-    num_heads: int | None = typer.Option(
-        None, "--num-heads", min=1, help="Attention heads, when not DINOv2's 64-wide."
-    ),
-    name: str | None = typer.Option(
-        None, "--name", help="Teacher name recorded in stores (default from source/arch)."
-    ),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing teacher folder."),
+    checkpoint: Annotated[
+        Path,
+        typer.Argument(
+            help="SAM 3D's ss_generator.ckpt (a Lightning pickle) or the same tensors as .safetensors; with "
+            "--source dinov2, a public DINOv2-reg checkpoint (torch hub .pth or timm model.safetensors)."
+        ),
+    ],
+    out: OutDir,
+    trust_pickle: Annotated[
+        bool,
+        typer.Option(
+            "--trust-pickle",
+            help="Allow opening a pickle (.ckpt/.pth). Unpickling can run arbitrary code: pass this only for a "
+            "file from a source you trust (facebook/sam-3d-objects). The output is safetensors, so this "
+            "happens once.",
+        ),
+    ] = ConvertConfig.trust_pickle,
+    source: Annotated[
+        Source, typer.Option(help="Checkpoint kind: sam3d (ss_generator) or dinov2.")
+    ] = ConvertConfig.source,
+    projection: Annotated[
+        bool,
+        typer.Option(
+            help="Keep SAM 3D's learned projection (projection_nets.0) and index embedding (idx_emb) as "
+            "separate tensors, so targets can be made with or without them."
+        ),
+    ] = ConvertConfig.projection,
+    preset: Annotated[
+        Preset | None,
+        typer.Option(
+            help="Architecture the checkpoint must match (vit-l: timm vit_large_patch14_reg4_dinov2 at 518 "
+            "px). Default: read from the tensor shapes, with DINOv2's 64-wide attention heads."
+        ),
+    ] = ConvertConfig.preset,
+    num_heads: Annotated[
+        int | None, typer.Option(min=1, help="Attention heads, when not DINOv2's 64-wide.")
+    ] = ConvertConfig.num_heads,
+    name: Annotated[
+        str | None, typer.Option(help="Teacher name recorded in stores (default from source/arch).")
+    ] = ConvertConfig.name,
+    overwrite: Overwrite = ConvertConfig.overwrite,
 ) -> None:
     """Convert a checkpoint into a teacher folder (the only command that may open a pickle)."""
-    from sam3d.annotate.teacher.weights import TeacherError
-
-    cfg = ConvertConfig(
-        checkpoint,
-        out,
-        source.value,
-        trust_pickle,
-        projection,
-        preset.value if preset else None,
-        num_heads,
-        name,
-        overwrite,
-    )
-    try:
+    cfg = ConvertConfig(checkpoint, out, source, trust_pickle, projection, preset, num_heads, name, overwrite)
+    with user_errors():
         path = run_convert(cfg)
-    except TeacherError as e:
-        _fail(e)
     info = describe(path)
     typer.echo(
         f"wrote {path}: {info['name']}, {info['parameters'] / 1e6:.1f}M parameters, "
@@ -177,38 +163,30 @@ def convert_cmd(
 
 @app.command("init")
 def init_cmd(
-    out: Path = typer.Option(..., "--out", "-o", help="Teacher folder to write."),
-    preset: Preset = typer.Option(
-        Preset.tiny, "--preset", help="Architecture: tiny (tests, demo) or vit-l (timing)."
-    ),
-    seed: int = typer.Option(0, "--seed", help="Seed of the random weights."),
-    projection: bool = typer.Option(
-        True, "--projection/--no-projection", help="Include a random SAM 3D projection."
-    ),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing teacher folder."),
+    out: OutDir,
+    preset: Annotated[
+        Preset, typer.Option(help="Architecture: tiny (tests, demo) or vit-l (timing).")
+    ] = InitConfig.preset,
+    seed: Annotated[int, typer.Option(help="Seed of the random weights.")] = InitConfig.seed,
+    projection: Annotated[
+        bool, typer.Option(help="Include a random SAM 3D projection.")
+    ] = InitConfig.projection,
+    overwrite: Overwrite = InitConfig.overwrite,
 ) -> None:
     """Write a teacher folder with random weights of the real architecture (never for real targets)."""
-    from sam3d.annotate.teacher.weights import TeacherError
-
-    try:
-        path = run_init(InitConfig(out, preset.value, seed, projection, overwrite))
-    except TeacherError as e:
-        _fail(e)
-    typer.echo(f"wrote {path}: random {preset.value} teacher (seed {seed})")
+    with user_errors():
+        path = run_init(InitConfig(out, preset, seed, projection, overwrite))
+    typer.echo(f"wrote {path}: random {preset} teacher (seed {seed})")
 
 
 @app.command("info")
 def info_cmd(
-    path: Path = typer.Argument(..., help="A teacher folder, or a timm DINOv2-reg .safetensors file."),
-    as_json: bool = typer.Option(False, "--json", help="Print the description as JSON."),
+    path: Annotated[Path, typer.Argument(help="A teacher folder, or a timm DINOv2-reg .safetensors file.")],
+    as_json: Annotated[bool, typer.Option("--json", help="Print the description as JSON.")] = False,
 ) -> None:
     """Load a teacher strictly and describe it."""
-    from sam3d.annotate.teacher.weights import TeacherError
-
-    try:
+    with user_errors():
         info = describe(path)
-    except TeacherError as e:
-        _fail(e)
     if as_json:
         typer.echo(json.dumps(info, indent=2))
         return

@@ -1,16 +1,27 @@
-"""The teacher annotation step: an episode's frames and token masks in, its store rows' targets out."""
+"""The teacher annotation step: an episode's frames and token masks in, its store rows' targets out.
+
+`TeacherStep.targets(episode, token_masks, masks)` is the step on its own; `run(work)` is the same over the
+pipeline's work item, reading the grounding step's output and the frames the executor already decoded.
+The targets are not cached: they are the store's token packs.
+"""
 
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Iterator, Mapping, Sequence
+import time
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, Protocol
 
 import numpy as np
 
+from sam3d.annotate.pipeline.step import EpisodeWork, StepOutput, step_record
 from sam3d.annotate.teacher.teacher import TargetConfig, Teacher, TeacherInputError
-from sam3d.schemas.manifest import StudentGrid, TeacherSpec
+from sam3d.schemas import codec
+from sam3d.schemas.manifest import StepRecord, StudentGrid, TeacherSpec
+
+# camera, ascending frame indices -> those frames, `H W 3` uint8 RGB, in order
+FrameReader = Callable[[str, Sequence[int]], Iterator[np.ndarray]]
 
 
 class FramesEpisode(Protocol):
@@ -41,12 +52,25 @@ class EpisodeTargets:
 
 
 @dataclass(frozen=True)
+class TeacherTokens:
+    """`run`'s value: per store row (frame, camera order) its `k_i D_T` float32 targets, and the `R L` bool
+    token masks the rows are stored with (crop mode may drop cells outside the crop window)."""
+
+    tokens: list[np.ndarray]
+    token_masks: np.ndarray
+
+
+@dataclass(frozen=True)
 class TeacherStep:
     """Run the teacher over every (frame, camera) of an episode that has object tokens, `batch_size`
     images per forward, decoding frames as they are needed (one pass per camera)."""
 
     name: ClassVar[str] = "teacher"
-    version: ClassVar[str] = "1"
+    # "1+1": the pipeline's step version and the stage's, as stores recorded them while they were two
+    # classes.
+    version: ClassVar[str] = "1+1"
+    needs: ClassVar[tuple[str, ...]] = ("grounding",)
+    cached: ClassVar[bool] = False
     teacher: Teacher
     target_config: TargetConfig = field(default_factory=TargetConfig)
     grid: StudentGrid = field(default_factory=StudentGrid)
@@ -63,7 +87,37 @@ class TeacherStep:
     def spec(self) -> TeacherSpec:
         return self.teacher.spec(self.target_config)
 
-    def run(
+    def record(self) -> StepRecord:
+        info = self.teacher.info
+        return step_record(self, [info.name], {info.name: self.teacher.weights_sha256})
+
+    def run(self, work: EpisodeWork) -> StepOutput:
+        g = work.outputs["grounding"]  # annotate.grounding.step.Grounded
+        cams, n_v = tuple(work.cameras), len(work.cameras)
+        per_cam = g.token_masks.reshape(-1, n_v, g.token_masks.shape[-1])  # T V L: rows are (frame, camera)
+        token_masks = {c: per_cam[:, v] for v, c in enumerate(cams)}
+        masks = None
+        if self.target_config.input_mode == "crop":
+            masks = {c: [None] * len(per_cam) for c in cams}
+            for row in g.rows:
+                if row["has_target"]:
+                    masks[row["camera"]][row["frame_index"]] = codec.rle_decode(
+                        row["mask_rle"], (row["mask_height"], row["mask_width"])
+                    )
+
+        def decoded(camera: str, indices: Sequence[int]) -> Iterator[np.ndarray]:
+            video = work.frames[camera]
+            return (video[i] for i in indices)
+
+        t0 = time.perf_counter()
+        n_t = len(work.frames[cams[0]])
+        out = self._targets(work.episode_index, n_t, cams, decoded, token_masks, masks)
+        seconds = time.perf_counter() - t0
+        ran = int(g.token_masks.any(axis=1).sum())  # frames without object tokens never reach the network
+        tokens = TeacherTokens(out.row_tokens, out.token_mask.reshape(-1, out.token_mask.shape[-1]))
+        return StepOutput(tokens, {"teacher": ran}, {"teacher": seconds})
+
+    def targets(
         self,
         episode: FramesEpisode,
         token_masks: Mapping[str, np.ndarray],
@@ -71,22 +125,34 @@ class TeacherStep:
         cameras: Sequence[str] | None = None,
     ) -> EpisodeTargets:
         """token_masks: camera -> `T L` bool; masks: camera -> T pixel masks `H W` (crop mode); cameras: the
-        student's order (default: the episode's)."""
+        student's order (default: the episode's). Frames are decoded as they are needed."""
         cams = tuple(cameras or episode.camera_keys)
-        n_t, n_v, n_l = int(episode.length), len(cams), self.grid.tokens_per_camera
+        return self._targets(
+            episode.episode_index, int(episode.length), cams, episode.frames, token_masks, masks
+        )
+
+    def _targets(
+        self,
+        episode_index: int,
+        n_t: int,
+        cams: tuple[str, ...],
+        frames: FrameReader,
+        token_masks: Mapping[str, np.ndarray],
+        masks: Mapping[str, Sequence[np.ndarray | None]] | None,
+    ) -> EpisodeTargets:
+        n_v, n_l = len(cams), self.grid.tokens_per_camera
         tm = {}
         for c in cams:
             if c not in token_masks:
-                raise TeacherInputError(f"episode {episode.episode_index}: no token masks for camera {c}")
+                raise TeacherInputError(f"episode {episode_index}: no token masks for camera {c}")
             tm[c] = np.asarray(token_masks[c], dtype=bool)
             if tm[c].shape != (n_t, n_l):
                 raise TeacherInputError(
-                    f"episode {episode.episode_index} camera {c}: token masks {tm[c].shape}, "
-                    f"expected ({n_t}, {n_l})"
+                    f"episode {episode_index} camera {c}: token masks {tm[c].shape}, expected ({n_t}, {n_l})"
                 )
         need = [(t, v) for t in range(n_t) for v, c in enumerate(cams) if tm[c][t].any()]
-        # One ascending decode per camera, consumed in (frame, camera) order as batches fill.
-        streams = {c: episode.frames(c, [t for t, v in need if cams[v] == c]) for c in cams}
+        # One ascending pass per camera, consumed in (frame, camera) order as batches fill.
+        streams = {c: frames(c, [t for t, v in need if cams[v] == c]) for c in cams}
         row_tokens = [np.zeros((0, self.teacher.dim), np.float32) for _ in range(n_t * n_v)]
         out_mask = np.zeros((n_t, n_v, n_l), bool)
         windows: list[tuple[int, int, int, int] | None] = [None] * (n_t * n_v)
@@ -95,7 +161,7 @@ class TeacherStep:
             chunk = need[s : s + bs]
             frames = [next(streams[cams[v]]) for t, v in chunk]
             chunk_masks = None if masks is None else [masks[cams[v]][t] for t, v in chunk]
-            names = [f"episode {episode.episode_index} frame {t} camera {cams[v]}" for t, v in chunk]
+            names = [f"episode {episode_index} frame {t} camera {cams[v]}" for t, v in chunk]
             out = self.teacher.targets(
                 frames,
                 np.stack([tm[cams[v]][t] for t, v in chunk]),
@@ -108,4 +174,4 @@ class TeacherStep:
                 row_tokens[t * n_v + v] = out.tokens[j]
                 out_mask[t, v] = out.token_mask[j]
                 windows[t * n_v + v] = out.windows[j].box
-        return EpisodeTargets(episode.episode_index, cams, row_tokens, out_mask, windows)
+        return EpisodeTargets(episode_index, cams, row_tokens, out_mask, windows)

@@ -4,21 +4,13 @@ A teacher folder holds `teacher.safetensors` (`backbone.*` in timm's layout, plu
 `idx_emb` when SAM 3D's projection was kept, as separate tensors) and `teacher.json` (architecture, name,
 provenance). `convert_checkpoint` is the only code that opens a pickle, and only when told the file is
 trusted. Every load compares the file's keys and shapes with the model's: a missing, unexpected or
-misshapen tensor is an error that names it, never a partly random teacher.
-
-Layouts read:
-- SAM 3D `ss_generator.ckpt` (a Lightning pickle, weights under `state_dict`) or the same tensors as
-  `.safetensors`: `_base_models.condition_embedder.module_list.0.backbone.<hub DINOv2 names>`,
-  `...projection_nets.0.{0: LayerNorm, 1: w1/w2/w3}`, `...idx_emb`.
-- Public DINOv2 with registers: torch hub layout (`dinov2_vitl14_reg4_pretrain.pth`, a pickle) or timm's
-  (`timm/vit_large_patch14_reg4_dinov2.lvd142m` `model.safetensors`, loadable directly).
+misshapen tensor is an error that names it, never a partly random teacher. The checkpoint layouts read
+are `checkpoint`'s.
 """
 
 from __future__ import annotations
 
 import json
-import pickle
-import re
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -34,31 +26,25 @@ from sam3d.annotate.teacher.arch import (
     ViTArch,
     llama_hidden_dim,
 )
+from sam3d.annotate.teacher.checkpoint import (
+    PROJECTION_KEYS,
+    SAM3D_BACKBONE,
+    SAM3D_IDX_EMB,
+    SAM3D_PROJECTION,
+    TeacherError,
+    check_keys,
+    hub_to_timm,
+    infer_hub_arch,
+    infer_timm_arch,
+    need_tensor,
+    read_checkpoint,
+)
 from sam3d.schemas.fileio import atomic_write, sha256_file
 
 TEACHER_JSON = "teacher.json"
 TEACHER_WEIGHTS = "teacher.safetensors"
 FORMAT = "sam3d-vla-teacher"
 FORMAT_VERSION = 1
-
-SAM3D_PREFIX = "_base_models.condition_embedder."
-SAM3D_BACKBONE = SAM3D_PREFIX + "module_list.0.backbone."
-SAM3D_PROJECTION = SAM3D_PREFIX + "projection_nets.0."
-SAM3D_IDX_EMB = SAM3D_PREFIX + "idx_emb"
-# SAM 3D's `nn.Sequential(LayerNorm, FeedForward)` -> our `SamProjection`.
-_PROJECTION_KEYS = {
-    "0.weight": "norm.weight",
-    "0.bias": "norm.bias",
-    "1.w1.weight": "w1.weight",
-    "1.w2.weight": "w2.weight",
-    "1.w3.weight": "w3.weight",
-}
-
-
-class TeacherError(ValueError):
-    """A teacher checkpoint or folder is unusable; the message names the file and the tensor."""
-
-    exit_code = 2
 
 
 @dataclass(frozen=True)
@@ -105,152 +91,6 @@ class TeacherInfo:
 
 
 # ---------------------------------------------------------------------------------------------------
-# Reading checkpoints
-
-
-def read_checkpoint(path: str | Path, *, trust_pickle: bool = False) -> dict[str, torch.Tensor]:
-    """The flat tensor dict of a `.safetensors` file or a torch pickle (`.ckpt`/`.pth`/`.pt`, a Lightning
-    checkpoint's `state_dict` unwrapped). A pickle can run code when opened: refused unless `trust_pickle`."""
-    path = Path(path)
-    if not path.is_file():
-        raise TeacherError(f"{path}: no such checkpoint file")
-    if path.suffix == ".safetensors":
-        from safetensors.torch import load_file
-
-        return load_file(str(path))
-    if not trust_pickle:
-        raise TeacherError(
-            f"{path} is a pickle (a Lightning/torch checkpoint), and opening a pickle can run arbitrary code. "
-            "Only if it comes from a source you trust (e.g. facebook/sam-3d-objects), pass --trust-pickle "
-            "(trust_pickle=True); the result is written as safetensors so this happens once."
-        )
-    # mmap: the generator's weights beside the encoder (several GB in ss_generator.ckpt) are never read in.
-    mmap = _is_zip(path)
-    try:
-        # The restricted unpickler first: plain tensors load without running anything.
-        ckpt = torch.load(path, map_location="cpu", weights_only=True, mmap=mmap)
-    except pickle.UnpicklingError:
-        # Lightning pickles hyper-parameters and callback state (arbitrary objects); the caller vouched.
-        ckpt = torch.load(path, map_location="cpu", weights_only=False, mmap=mmap)
-    state = ckpt.get("state_dict", ckpt) if isinstance(ckpt, Mapping) else None
-    if not isinstance(state, Mapping):
-        raise TeacherError(f"{path}: expected a state dict (or a Lightning checkpoint with 'state_dict')")
-    return {k: v for k, v in state.items() if isinstance(v, torch.Tensor)}
-
-
-def _is_zip(path: Path) -> bool:
-    """torch.save's (default, zip) format, which torch.load can memory-map; legacy pickles cannot be."""
-    import zipfile
-
-    return zipfile.is_zipfile(path)
-
-
-def _need(sd: Mapping[str, torch.Tensor], key: str, prefix: str, where: str) -> torch.Tensor:
-    if key not in sd:
-        raise TeacherError(f"{where}: missing tensor {prefix}{key}")
-    return sd[key]
-
-
-def infer_hub_arch(
-    hub: Mapping[str, torch.Tensor], *, num_heads: int | None, prefix: str, where: str
-) -> ViTArch:
-    """The architecture of a hub-layout DINOv2-reg state dict, from its tensor shapes. The head count is
-    not in the weights: DINOv2 uses 64-wide heads at every size, the default here."""
-    dim = _need(hub, "cls_token", prefix, where).shape[-1]
-    patch = _need(hub, "patch_embed.proj.weight", prefix, where).shape[-1]
-    n_pos = _need(hub, "pos_embed", prefix, where).shape[1] - 1  # the hub keeps a CLS position
-    grid = int(round(n_pos**0.5))
-    if grid * grid != n_pos:
-        raise TeacherError(f"{where}: {prefix}pos_embed has {n_pos} patch positions, not a square grid")
-    regs = _need(hub, "register_tokens", prefix, where).shape[1]
-    depth = 1 + max((int(m.group(1)) for k in hub if (m := re.match(r"blocks\.(\d+)\.", k))), default=-1)
-    if depth == 0:
-        raise TeacherError(f"{where}: no transformer blocks under {prefix}blocks.")
-    hidden = _need(hub, "blocks.0.mlp.fc1.weight", prefix, where).shape[0]
-    return ViTArch(
-        img_size=grid * patch,
-        patch_size=patch,
-        embed_dim=dim,
-        depth=depth,
-        num_heads=num_heads or max(1, dim // 64),
-        mlp_ratio=hidden / dim,
-        reg_tokens=regs,
-    )
-
-
-def infer_timm_arch(sd: Mapping[str, torch.Tensor], *, num_heads: int | None, where: str) -> ViTArch:
-    """The architecture of a timm-layout `vit_*_reg4_dinov2` state dict (no CLS position)."""
-    dim = _need(sd, "cls_token", "", where).shape[-1]
-    patch = _need(sd, "patch_embed.proj.weight", "", where).shape[-1]
-    n_pos = _need(sd, "pos_embed", "", where).shape[1]
-    grid = int(round(n_pos**0.5))
-    if grid * grid != n_pos:
-        raise TeacherError(
-            f"{where}: pos_embed has {n_pos} positions; a DINOv2-reg timm model has a square grid "
-            "without a CLS position"
-        )
-    regs = _need(sd, "reg_token", "", where).shape[1]
-    depth = 1 + max((int(m.group(1)) for k in sd if (m := re.match(r"blocks\.(\d+)\.", k))), default=-1)
-    hidden = _need(sd, "blocks.0.mlp.fc1.weight", "", where).shape[0]
-    return ViTArch(
-        img_size=grid * patch,
-        patch_size=patch,
-        embed_dim=dim,
-        depth=depth,
-        num_heads=num_heads or max(1, dim // 64),
-        mlp_ratio=hidden / dim,
-        reg_tokens=regs,
-    )
-
-
-def hub_to_timm(
-    hub: Mapping[str, torch.Tensor], backbone: torch.nn.Module, *, prefix: str, where: str
-) -> dict:
-    """Hub DINOv2-reg names -> timm's, through timm's own `checkpoint_filter_fn` (drops `mask_token`, folds the
-    CLS position into `cls_token`, renames `register_tokens`). Keys and shapes are checked first, so the
-    filter's silent resampling of mismatched grids never happens."""
-    from timm.models.vision_transformer import checkpoint_filter_fn
-
-    expected: dict[str, tuple[int, ...]] = {}
-    for k, v in backbone.state_dict().items():
-        shape = tuple(v.shape)
-        if k == "reg_token":
-            expected["register_tokens"] = shape
-        elif k == "pos_embed":
-            expected[k] = (shape[0], shape[1] + 1, shape[2])
-        else:
-            expected[k] = shape
-    expected["mask_token"] = (1, expected["cls_token"][-1])
-    _check_keys(dict(hub), expected, prefix, where)
-    return checkpoint_filter_fn(dict(hub), backbone)
-
-
-def _check_keys(
-    sd: Mapping[str, Any], expected: Mapping[str, tuple[int, ...]], prefix: str, where: str
-) -> None:
-    """Raise naming every missing, unexpected or misshapen tensor of `sd` (values: tensors)."""
-    missing = sorted(set(expected) - set(sd))
-    unexpected = sorted(set(sd) - set(expected))
-    problems = []
-    if missing:
-        problems.append(
-            "missing " + ", ".join(prefix + k for k in missing[:8]) + (" ..." if len(missing) > 8 else "")
-        )
-    if unexpected:
-        problems.append(
-            "unexpected "
-            + ", ".join(prefix + k for k in unexpected[:8])
-            + (" ..." if len(unexpected) > 8 else "")
-        )
-    for k in sorted(set(sd) & set(expected)):
-        shape = tuple(sd[k].shape)
-        if shape != tuple(expected[k]):
-            problems.append(f"{prefix}{k} has shape {shape}, expected {tuple(expected[k])}")
-    if problems:
-        raise TeacherError(f"{where}: " + "; ".join(problems))
-
-
-# ---------------------------------------------------------------------------------------------------
 # Conversion
 
 
@@ -289,8 +129,8 @@ def convert_checkpoint(
             )
         arch = infer_hub_arch(hub, num_heads=num_heads, prefix=SAM3D_BACKBONE, where=where)
         if projection:
-            w1 = _need(sd, SAM3D_PROJECTION + "1.w1.weight", "", where)
-            idx = _need(sd, SAM3D_IDX_EMB, "", where)
+            w1 = need_tensor(sd, SAM3D_PROJECTION + "1.w1.weight", "", where)
+            idx = need_tensor(sd, SAM3D_IDX_EMB, "", where)
             proj_arch = ProjectionArch(hidden_dim=w1.shape[0], idx_groups=idx.shape[0])
         model = TeacherModel(arch, proj_arch)
         timm_sd = hub_to_timm(hub, model.backbone, prefix=SAM3D_BACKBONE, where=where)
@@ -298,10 +138,10 @@ def convert_checkpoint(
         if proj_arch is not None:
             proj = {k[len(SAM3D_PROJECTION) :]: v for k, v in sd.items() if k.startswith(SAM3D_PROJECTION)}
             expected = {
-                k: tuple(model.projection.state_dict()[ours].shape) for k, ours in _PROJECTION_KEYS.items()
+                k: tuple(model.projection.state_dict()[ours].shape) for k, ours in PROJECTION_KEYS.items()
             }
-            _check_keys(proj, expected, SAM3D_PROJECTION, where)
-            state.update({"projection." + _PROJECTION_KEYS[k]: v for k, v in proj.items()})
+            check_keys(proj, expected, SAM3D_PROJECTION, where)
+            state.update({"projection." + PROJECTION_KEYS[k]: v for k, v in proj.items()})
             state["idx_emb"] = sd[SAM3D_IDX_EMB]
         default_name = "sam3d-dinov2"
     elif source == "dinov2":
@@ -314,7 +154,7 @@ def convert_checkpoint(
         else:
             arch = infer_timm_arch(sd, num_heads=num_heads, where=where)
             model = TeacherModel(arch)
-            _check_keys(sd, {k: tuple(v.shape) for k, v in model.backbone.state_dict().items()}, "", where)
+            check_keys(sd, {k: tuple(v.shape) for k, v in model.backbone.state_dict().items()}, "", where)
             state = {"backbone." + k: v for k, v in sd.items()}
         default_name = "dinov2"
     else:
@@ -335,7 +175,7 @@ def convert_checkpoint(
         },
     )
     # Load into the model strictly before anything is written: a folder that would not load is never made.
-    _check_keys(state, {k: tuple(v.shape) for k, v in model.state_dict().items()}, "", where)
+    check_keys(state, {k: tuple(v.shape) for k, v in model.state_dict().items()}, "", where)
     model.load_state_dict(state, strict=True)
     return save_teacher(state, info, out)
 
@@ -354,7 +194,10 @@ def save_teacher(state: Mapping[str, torch.Tensor], info: TeacherInfo, out: str 
 
     out = Path(out)
     tensors = {k: v.detach().to("cpu").contiguous() for k, v in state.items()}
-    atomic_write(out / TEACHER_WEIGHTS, save(tensors, metadata={"format": FORMAT, "name": info.name}))
+    # One metadata key: safetensors keeps the metadata in a hash map whose order changes from process to
+    # process, and two keys made the file's bytes (its sha256, recorded in the manifest and in the teacher
+    # step's config hash) differ between two writes of the same weights. The name is in teacher.json.
+    atomic_write(out / TEACHER_WEIGHTS, save(tensors, metadata={"format": FORMAT}))
     atomic_write(out / TEACHER_JSON, info.to_json().encode())
     return out
 
@@ -434,7 +277,7 @@ def load_teacher_model(path: str | Path) -> tuple[TeacherModel, TeacherInfo, str
     expected = {k: tuple(v.shape) for k, v in model.state_dict().items()}
     if not path.is_dir():  # a bare timm file holds the backbone alone, unprefixed
         expected = {k.removeprefix("backbone."): v for k, v in expected.items()}
-    _check_keys(state, expected, "", str(weights))
+    check_keys(state, expected, "", str(weights))
     if not path.is_dir():
         state = {"backbone." + k: v for k, v in state.items()}
     model.load_state_dict(state, strict=True)

@@ -1,9 +1,11 @@
-"""Synthetic pick-and-place episodes with distinct coloured objects, and writers that put them on disk
-through the real libraries (lerobot's own dataset writer here; bag and MCAP writers in `samples_bags`).
+"""The bundled sample `make demo` runs on: synthetic pick-and-place episodes with distinct coloured
+objects, written as a LeRobot v3 dataset by lerobot's own writer (a user's clone has no sample data of its
+own, and needs none).
 
-Used by the tests' fixtures and by `make demo` (a user's clone has no sample data of its own). Each
-episode carries its ground truth: per-camera object masks, the gripper events and the subtask spans,
-so that masks, token masks and subtask boundaries can be checked against it.
+The tests build on it too (`tests/fixtures/`: the same episodes as ROS bags, MCAP, CALVIN files and
+feature stores). Each episode carries its ground truth: per-camera object masks, the gripper events and the
+subtask spans, so that masks, token masks and subtask boundaries can be checked against it. This module
+uses no stage's code (numpy and lerobot's writer only).
 
 Conventions: `state = [x, y, z, gripper]` with gripper 1.0 open and 0.0 closed; `action = [dx, dy, dz,
 grip]` with grip -1 = open and +1 = close (LIBERO's convention).

@@ -188,6 +188,7 @@ def test_every_command_explains_every_option():
     """`--help` of the root and of each registered command documents each of its options."""
     import click
     import typer
+    from typer.core import TyperGroup, TyperOption  # typer carries its own click: not click.Group/Option
 
     from sam3d.cli import COMMANDS, LazyGroup
 
@@ -201,18 +202,21 @@ def test_every_command_explains_every_option():
 
     def walk(cmd, path):
         yield cmd, path
-        if isinstance(cmd, click.Group):
+        if isinstance(cmd, TyperGroup):
             for sub in cmd.list_commands(click.Context(cmd)):
                 yield from walk(cmd.get_command(click.Context(cmd), sub), [*path, sub])
 
+    walked = []
     for name in COMMANDS:
         for cmd, path in walk(group.get_command(click.Context(group), name), [name]):
+            walked.append(" ".join(path))
             assert cmd.help or cmd.short_help, f"sam3d {' '.join(path)} has no help text"
             for param in cmd.params:
-                if isinstance(param, click.Option) and param.name != "help":
+                if isinstance(param, TyperOption) and param.name != "help":
                     assert param.help, f"sam3d {' '.join(path)}: option {param.opts} has no help text"
             out = runner.invoke(app, [*path, "--help"])
             assert out.exit_code == 0, (path, out.output)
+    assert {"teacher convert", "ingest convert", "eval libero", "schema export"} <= set(walked)
 
 
 def test_writer_drops_a_cut_off_journal_line_and_packs_are_reproducible(tmp_path):

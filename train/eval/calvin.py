@@ -21,6 +21,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from sam3d.errors import UnavailableError
 from sam3d.schemas.fileio import atomic_write
 from sam3d.train.eval.results import calvin_summary, calvin_table
 
@@ -36,7 +37,7 @@ INSTALL_HINT = (
 )
 
 
-class CalvinUnavailable(RuntimeError):
+class CalvinUnavailable(UnavailableError, RuntimeError):
     """CALVIN's simulator or evaluation package is not installed."""
 
 

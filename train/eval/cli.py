@@ -1,17 +1,20 @@
 """`sam3d eval libero|calvin` and `sam3d probe`. Imports stay light here; the work happens in `run` functions.
 
-Exit codes: 0 done; 1 bad input (checkpoint, store, option values; the message names what); 4 the simulator
+Exit codes: 0 done; 2 bad input (checkpoint, store, option values; the message names what); 4 the simulator
 the command needs is not installed (the message says how to install it).
 """
 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Annotated
 
 import typer
 
-EXIT_BAD_INPUT = 2
-EXIT_UNAVAILABLE = 4
+from sam3d.shell import Device, config_from, fail, user_errors
+from sam3d.train.eval.calvin import CalvinEvalConfig
+from sam3d.train.eval.libero import FULL_TRIALS, LiberoEvalConfig
+from sam3d.train.eval.libero_env import SUITES
 
 eval_app = typer.Typer(
     add_completion=False,
@@ -25,12 +28,10 @@ def _eval_group() -> None:
     """Evaluate a trained policy in simulation (LIBERO, CALVIN) under the paper's protocols."""
 
 
-SUITE_CHOICES = ["spatial", "object", "goal", "10", "all"]
-
-
-def _fail(msg: str, code: int) -> typer.Exit:
-    typer.secho(f"error: {msg}", err=True, fg=typer.colors.RED)
-    return typer.Exit(code)
+SUITE_CHOICES = [*SUITES, "all"]
+# Bad input of a simulation run: a checkpoint or dataset that is not there or does not load.
+BAD_INPUT = (ValueError, FileNotFoundError)
+Label = Annotated[str, typer.Option(help="Row label for this policy in table.md.")]
 
 
 def _int_list(text: str | None, what: str) -> tuple[int, ...] | None:
@@ -39,9 +40,7 @@ def _int_list(text: str | None, what: str) -> tuple[int, ...] | None:
     try:
         return tuple(int(x) for x in text.split(",") if x.strip())
     except ValueError:
-        raise _fail(
-            f"{what} must be a comma-separated list of integers, got {text!r}", EXIT_BAD_INPUT
-        ) from None
+        raise fail(f"{what} must be a comma-separated list of integers, got {text!r}") from None
 
 
 @eval_app.command("libero")
@@ -56,10 +55,10 @@ def libero_cmd(
         "all", "--suite", help="LIBERO suite: spatial, object, goal, 10 (LIBERO-Long) or all."
     ),
     trials: int = typer.Option(
-        50,
+        FULL_TRIALS,
         "--trials",
         min=1,
-        max=50,
+        max=FULL_TRIALS,
         help="Trials per task (trial i starts from fixed initial state i); 50 is the protocol.",
     ),
     out: Path = typer.Option(
@@ -77,44 +76,33 @@ def libero_cmd(
         help="Cap on policy steps per episode (a quick run; default openpi's 220/280/300/520).",
     ),
     videos: int = typer.Option(
-        3, "--videos", min=0, help="Rollout videos per suite (first trial of the first N tasks)."
+        LiberoEvalConfig.videos,
+        "--videos",
+        min=0,
+        help="Rollout videos per suite (first trial of the first N tasks).",
     ),
-    device: str = typer.Option(
-        "auto", "--device", help="Torch device for the policy: auto, cpu, cuda, cuda:1 ..."
-    ),
-    label: str = typer.Option("ours (this run)", "--label", help="Row label for this policy in table.md."),
+    device: Device = LiberoEvalConfig.device,
+    label: Label = LiberoEvalConfig.label,
 ) -> None:
     """Roll out a policy in LIBERO under openpi's protocol.
 
     50 fixed initial states x 10 tasks per suite, replan every 5 steps, 10 wait steps, 224 px input. Writes
     per-task success (results.json), the paper's Table 1 with our row beside it (table.md) and a few videos.
     """
+    options = dict(locals())  # every parameter, named as the config field it sets
     from sam3d.train.eval import libero_env as le
 
     if suite not in SUITE_CHOICES:
-        raise _fail(f"--suite {suite!r}: choose one of {', '.join(SUITE_CHOICES)}", EXIT_BAD_INPUT)
+        raise fail(f"--suite {suite!r}: choose one of {', '.join(SUITE_CHOICES)}")
     suites = tuple(le.SUITES.values()) if suite == "all" else (le.SUITES[suite],)
-    try:
+    with user_errors(*BAD_INPUT):
         le.prepare_libero()
-        from sam3d.train.eval.libero import LiberoEvalConfig, run
-        from sam3d.train.eval.policy import CheckpointError
+        from sam3d.train.eval.libero import run
 
-        cfg = LiberoEvalConfig(
-            policy=policy,
-            out=out,
-            suites=suites,
-            trials=trials,
-            tasks=_int_list(tasks, "--tasks"),
-            max_steps=max_steps,
-            videos=videos,
-            device=device,
-            label=label,
+        cfg = config_from(
+            LiberoEvalConfig, options, ignore=("suite",), suites=suites, tasks=_int_list(tasks, "--tasks")
         )
         results = run(cfg)
-    except le.LiberoUnavailable as e:
-        raise _fail(str(e), EXIT_UNAVAILABLE) from None
-    except (CheckpointError, ValueError, FileNotFoundError) as e:
-        raise _fail(str(e), EXIT_BAD_INPUT) from None
     rates = {k: f"{100 * v['success_rate']:.1f}%" for k, v in results["suites"].items()}
     typer.echo(f"success {rates}; wrote {out / 'results.json'} and {out / 'table.md'}")
 
@@ -131,46 +119,32 @@ def calvin_cmd(
         Path("eval_calvin"), "--out", help="Output folder: results.json, table.md, chains.jsonl."
     ),
     chains: int = typer.Option(
-        1000,
+        CalvinEvalConfig.chains,
         "--chains",
         min=1,
-        max=1000,
+        max=CalvinEvalConfig.chains,
         help="Evaluation chains (the official 1000; the first 500 are the paper's comparison).",
     ),
     ep_len: int = typer.Option(
-        360, "--ep-len", min=1, help="Env steps allowed per subtask (the protocol's 360)."
+        CalvinEvalConfig.ep_len, "--ep-len", min=1, help="Env steps allowed per subtask (the protocol's 360)."
     ),
-    replan: int = typer.Option(5, "--replan", min=1, help="Actions executed from each predicted chunk."),
-    device: str = typer.Option("auto", "--device", help="Torch device for the policy."),
-    label: str = typer.Option("ours (this run)", "--label", help="Row label in table.md."),
+    replan: int = typer.Option(
+        CalvinEvalConfig.replan, "--replan", min=1, help="Actions executed from each predicted chunk."
+    ),
+    device: Device = CalvinEvalConfig.device,
+    label: Label = CalvinEvalConfig.label,
 ) -> None:
     """CALVIN ABC->D under the official protocol (needs calvin_env).
 
     1000 chains of 5 language subtasks in env D (CALVIN's own sequences), 360 steps per subtask, a chain
     stopping at its first failure; success at 1..5 and average length, over all chains and the first 500.
     """
+    options = dict(locals())  # every parameter, named as the config field it sets
     from sam3d.train.eval import calvin
 
-    try:
+    with user_errors(*BAD_INPUT):
         calvin.require_calvin()
-        from sam3d.train.eval.policy import CheckpointError
-
-        results = calvin.run(
-            calvin.CalvinEvalConfig(
-                policy=policy,
-                dataset=dataset,
-                out=out,
-                chains=chains,
-                ep_len=ep_len,
-                replan=replan,
-                device=device,
-                label=label,
-            )
-        )
-    except calvin.CalvinUnavailable as e:
-        raise _fail(str(e), EXIT_UNAVAILABLE) from None
-    except (CheckpointError, ValueError, FileNotFoundError) as e:
-        raise _fail(str(e), EXIT_BAD_INPUT) from None
+        results = calvin.run(config_from(CalvinEvalConfig, options))
     typer.echo(
         f"average length {results['first_500']['average_length']:.2f} (first 500), "
         f"{results['all']['average_length']:.2f} (all {results['all']['chains']}); wrote {out / 'table.md'}"
@@ -230,40 +204,25 @@ def probe_cmd(
         help="Feature normalisation before the probe: none, "
         "token (parameter-free LayerNorm per token) or channel (train-split z-score).",
     ),
-    device: str = typer.Option("auto", "--device", help="Torch device."),
+    device: Device = "auto",  # ProbeConfig.device (train/probe.py imports torch)
 ) -> None:
     """Probe how recoverable the cached 3-D targets are from a frozen policy's layer-m image tokens.
 
     The whole VLA is frozen; only a 2-layer MLP is trained, with the alignment's masked normalised MSE, and
     its loss is reported on held-out episodes. Several --policy give a comparison table and plot.
     """
+    options = dict(locals())  # every parameter, named as the config field it sets
     from sam3d.train import probe
-    from sam3d.train.eval.policy import CheckpointError
 
     named = []
     for i, item in enumerate(policy):
         name, sep, path = item.partition("=")
         named.append((name, Path(path)) if sep else (Path(item).name or f"policy{i}", Path(item)))
     if len({n for n, _ in named}) != len(named):
-        raise _fail(f"policy names must differ: {[n for n, _ in named]} (use NAME=PATH)", EXIT_BAD_INPUT)
-    cfg = probe.ProbeConfig(
-        policies=tuple(named),
-        cache=cache,
-        out=out,
-        dataset=dataset,
-        layer=layer,
-        holdout=holdout,
-        steps=steps,
-        hidden=hidden,
-        max_frames=max_frames,
-        seed=seed,
-        device=device,
-        feature_norm=feature_norm,
-    )
-    try:
+        raise fail(f"policy names must differ: {[n for n, _ in named]} (use NAME=PATH)")
+    cfg = config_from(probe.ProbeConfig, options, ignore=("policy",), policies=tuple(named))
+    with user_errors(*BAD_INPUT, KeyError):
         results = probe.run(cfg)
-    except (CheckpointError, probe.ProbeError, ValueError, FileNotFoundError, KeyError) as e:
-        raise _fail(str(e), EXIT_BAD_INPUT) from None
     for r in results["policies"]:
         typer.echo(f"{r['name']}: held-out probe loss {r['heldout_loss']:.4f} (train {r['train_loss']:.4f})")
     typer.echo(f"wrote {out / 'probe.md'}, {out / 'probe.png'}")

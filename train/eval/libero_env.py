@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from sam3d.errors import UnavailableError
 from sam3d.schemas.fileio import atomic_write, cache_root
 
 # openpi's `examples/libero/main.py` (and lerobot's names for the suites).
@@ -41,7 +42,7 @@ DUMMY_ACTION = np.array([0, 0, 0, 0, 0, 0, -1], dtype=np.float32)
 CAMERAS = {"agentview_image": "image", "robot0_eye_in_hand_image": "image2"}
 
 
-class LiberoUnavailable(RuntimeError):
+class LiberoUnavailable(UnavailableError, RuntimeError):
     """LIBERO (or its assets, or a GL back end) is not installed; the message says how to install it."""
 
 

@@ -16,9 +16,10 @@ from typing import Any
 import numpy as np
 
 from sam3d.device import resolve_device
+from sam3d.errors import UserError
 
 
-class CheckpointError(ValueError):
+class CheckpointError(UserError, ValueError):
     """The checkpoint folder is missing, incomplete, or its weights do not match its config."""
 
 

@@ -24,6 +24,7 @@ import torch
 from lerobot.policies.pi0.modeling_pi0 import PI0Policy
 from torch import Tensor, nn
 
+from sam3d.errors import UserError
 from sam3d.train.losses import masked_normalized_mse
 from sam3d.train.policy.configuration_pi0_align import PI0AlignConfig
 from sam3d.train.tiny import tiny_pi0
@@ -42,7 +43,7 @@ UNUSED_PI0_HEADS = (
 BASE_INIT_MAY_MISS = (PROJECTOR_PREFIX, *UNUSED_PI0_HEADS)
 
 
-class WeightsMismatchError(ValueError):
+class WeightsMismatchError(UserError, ValueError):
     """A checkpoint does not hold exactly the weights the policy needs (the message lists what differs)."""
 
 

@@ -21,20 +21,20 @@ def _one_torch_thread():
 
 @pytest.fixture(scope="session")
 def tiny_models(tmp_path_factory):
-    from sam3d.annotate.grounding.models import build_tiny
+    from sam3d.annotate.grounding.tiny import build_tiny
 
     return build_tiny(tmp_path_factory.mktemp("grounding") / "tiny")
 
 
 @pytest.fixture(scope="session")
 def detector(tiny_models):
-    from sam3d.annotate.grounding.models import load_detector
+    from sam3d.annotate.grounding.detect import load_detector
 
     return load_detector(tiny_models.detector, device="cpu")
 
 
 @pytest.fixture(scope="session")
 def segmenter(tiny_models):
-    from sam3d.annotate.grounding.models import load_segmenter
+    from sam3d.annotate.grounding.segment import load_segmenter
 
     return load_segmenter(tiny_models.segmenter, device="cpu")

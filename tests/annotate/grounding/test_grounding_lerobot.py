@@ -10,9 +10,9 @@ import numpy as np
 from grounding_helpers import assert_valid_rows, subtasks_for
 
 from sam3d.annotate.grounding.step import GroundingConfig, GroundingStep, grounding_episode
-from sam3d.annotate.grounding.token_mask import token_mask
 from sam3d.annotate.ingest import open_source
 from sam3d.schemas import codec
+from sam3d.schemas.grid import token_mask
 
 FORCED = GroundingConfig(box_threshold=0.0, text_threshold=0.0, redetect_every=10)
 
@@ -34,7 +34,7 @@ def test_fixture_dataset_end_to_end(detector, segmenter, lerobot_dataset_root, s
             )
             episode = grounding_episode(ep, subtasks)
             assert episode.index_start == offset and episode.cameras == list(truth.frames)
-            res = step.run(episode)
+            res = step.ground(episode)
             table = assert_valid_rows(res, episode)
             assert table.column("index").to_pylist()[0] == offset
             assert set(table.column("subtask_index").to_pylist()) == set(range(len(truth.targets)))
@@ -49,7 +49,7 @@ def test_fixture_dataset_end_to_end(detector, segmenter, lerobot_dataset_root, s
             # Token masks are the rule applied to the stored mask, on the frame's own size.
             for r in res.results[:: max(1, len(res.results) // 12)]:
                 if r.has_target:
-                    assert np.array_equal(r.token_mask, token_mask(r.mask(), FORCED.token_mask))
+                    assert np.array_equal(r.token_mask, token_mask(r.mask(), FORCED.grid, FORCED.token_mask))
         offset += ep.length
 
 
@@ -65,7 +65,7 @@ def test_real_so101_sample_end_to_end(detector, segmenter, shared_samples):
     frame = episode.frames["observation.images.wrist"][0:1]
     assert frame.shape == (1, 360, 640, 3) and frame.dtype == np.uint8
 
-    res = GroundingStep(detector, segmenter, replace(FORCED, redetect_every=15)).run(episode)
+    res = GroundingStep(detector, segmenter, replace(FORCED, redetect_every=15)).ground(episode)
     table = assert_valid_rows(res, episode)
     assert table.column("index").to_pylist() == list(range(1530, 1620))
     calls = res.calls.per_camera["observation.images.wrist"]
@@ -77,9 +77,9 @@ def test_real_so101_sample_end_to_end(detector, segmenter, shared_samples):
         bits = codec.bitmap_unpack(r.to_row()["token_mask"], 256).reshape(16, 16)
         # Letterbox: 126 image rows centred in 224, so grid rows 0-2 and 13-15 are padding.
         assert not bits[:3].any() and not bits[13:].any()
-        assert np.array_equal(bits.ravel(), token_mask(mask, FORCED.token_mask))
+        assert np.array_equal(bits.ravel(), token_mask(mask, FORCED.grid, FORCED.token_mask))
 
-    none = GroundingStep(detector, segmenter, replace(FORCED, box_threshold=1.0, redetect_every=15)).run(
+    none = GroundingStep(detector, segmenter, replace(FORCED, box_threshold=1.0, redetect_every=15)).ground(
         episode
     )
     assert_valid_rows(none, episode)

@@ -11,14 +11,11 @@ import pytest
 import torch
 from safetensors.torch import load_file, save_file
 
+from sam3d.annotate.grounding.detect import load_detector
 from sam3d.annotate.grounding.instances import Detection
-from sam3d.annotate.grounding.models import (
-    ModelLoadError,
-    build_tiny,
-    load_detector,
-    load_segmenter,
-    resolve_model_folder,
-)
+from sam3d.annotate.grounding.models import ModelLoadError, resolve_model_folder
+from sam3d.annotate.grounding.segment import load_segmenter
+from sam3d.annotate.grounding.tiny import build_tiny
 from sam3d.device import DeviceError, resolve_dtype
 
 

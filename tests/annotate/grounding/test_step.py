@@ -2,7 +2,7 @@
 
 Random weights find nothing meaningful, so behaviour is made deterministic through the thresholds:
 `box_threshold=0` keeps every query (a detection on every frame asked), `box_threshold=1` none; a
-`lost_score` above the tiny tracker's object-score logit (about +1, see `models._tiny_segmenter`) makes
+`lost_score` above the tiny tracker's object-score logit (about +1, see `tiny._tiny_segmenter`) makes
 every tracked frame lost. Model calls are counted twice: by the step and by forward hooks on the models.
 """
 
@@ -50,7 +50,7 @@ def _counted_run(step, episode):
     det = ForwardCounter(step.detector.model)
     img = ForwardCounter(step.segmenter.image_model)
     try:
-        return step.run(episode), det, img
+        return step.ground(episode), det, img
     finally:
         det.close()
         img.close()
@@ -113,10 +113,10 @@ def test_a_confirmed_track_is_not_reseeded(detector, segmenter):
     ep = make_episode(seed=4, n_frames=60, task=3, cameras={FRONT: (96, 128)})
     episode = GroundingEpisode(0, subtasks_for(0, 60, [(0, 59)], ["white mug"]), ep.frames, [FRONT])
     cfg = replace(FORCED, redetect_every=20)
-    keep = GroundingStep(detector, segmenter, replace(cfg, match_iou=0.0)).run(episode)
+    keep = GroundingStep(detector, segmenter, replace(cfg, match_iou=0.0)).ground(episode)
     assert [r.frame_index for r in keep.results if r.source == "detection"] == [0]
     assert keep.calls.segmenter_image == 1 and keep.calls.detector == 3
-    reseed = GroundingStep(detector, segmenter, replace(cfg, match_iou=1.01)).run(episode)
+    reseed = GroundingStep(detector, segmenter, replace(cfg, match_iou=1.01)).ground(episode)
     assert [r.frame_index for r in reseed.results if r.source == "detection"] == [0, 20, 40]
     assert reseed.calls.segmenter_image == 3 and reseed.calls.detector == 3
 
@@ -141,7 +141,7 @@ def test_first_good_detection_mid_subtask_propagates_backwards(detector, segment
     frames[:25] = 0  # the camera sees nothing until frame 25
     subtasks = subtasks_for(0, 50, [(0, 49)], ["green block"])
     episode = GroundingEpisode(0, subtasks, {FRONT: frames}, [FRONT])
-    res = GroundingStep(BlindWhenDark(detector), segmenter, FORCED).run(episode)
+    res = GroundingStep(BlindWhenDark(detector), segmenter, FORCED).ground(episode)
     assert_valid_rows(res, episode)
     src = [r.source for r in res.results]
     assert src[25] == "detection" and res.calls.detector == 2  # keyframes 0 (dark) and 25
@@ -157,7 +157,7 @@ def test_same_phrase_twice_takes_an_instance_not_already_placed(detector, segmen
     episode = GroundingEpisode(0, subtasks, {FRONT: ep.frames[FRONT]}, [FRONT])
     # Any overlap counts as "placed", so the rule visibly removes hits.
     cfg = replace(FORCED, redetect_every=20, placed_iou=1e-6)
-    res = GroundingStep(detector, segmenter, cfg).run(episode)
+    res = GroundingStep(detector, segmenter, cfg).ground(episode)
     assert_valid_rows(res, episode)
     first = [r for r in res.results if r.subtask_index == 0 and r.has_target]
     placed_box = first[-1].box
@@ -195,3 +195,40 @@ def test_bad_input_is_named():
         GroundingEpisode(3, subtasks, {FRONT: ep.frames[FRONT][:5]}, [FRONT])
     with pytest.raises(ValueError, match="redetect_every"):
         GroundingConfig(redetect_every=0)
+
+
+def test_step_over_the_pipeline_work_item_and_its_cache_entry(detector, segmenter):
+    """`run(work)` is `ground` as store rows (token masks apart) with the model calls the summary counts;
+    its cache entry keeps rows and reasons, and loading it remakes the token masks under the step's own
+    rule, so a changed tau or dilation re-runs no detector or SAM2 (and keys the same cache folder)."""
+    from types import SimpleNamespace
+
+    from sam3d.annotate.pipeline.step import EpisodeWork, step_key
+    from sam3d.schemas.manifest import TokenMaskRule
+
+    ep = make_episode(seed=1, n_frames=12, task=0)
+    subtasks = subtasks_for(0, ep.length, [(0, 5), (6, 11)], ["red cube", "blue bowl"], ep.instruction)
+    step = GroundingStep(detector, segmenter, replace(FORCED, redetect_every=6))
+    work = EpisodeWork(
+        SimpleNamespace(episode_index=0), ep.frames, tuple(ep.frames), 7, {"subtasks": subtasks}
+    )
+    out = step.run(work)
+    direct = step.ground(GroundingEpisode(0, subtasks, ep.frames, list(ep.frames), index_start=7))
+    want_rows = [{k: v for k, v in r.to_row().items() if k != "token_mask"} for r in direct.results]
+    assert out.value.rows == want_rows and out.value.reasons == [r.reason for r in direct.results]
+    np.testing.assert_array_equal(out.value.token_masks, np.stack([r.token_mask for r in direct.results]))
+    c = direct.calls
+    assert out.calls == {"detector": c.detector, "segmenter": c.segmenter_image + c.segmenter_video}
+    assert set(out.seconds) == {"detector", "segmenter"}
+
+    loaded = step.load(step.dump(out.value))
+    assert loaded.rows == out.value.rows
+    np.testing.assert_array_equal(loaded.token_masks, out.value.token_masks)
+    wider = GroundingStep(
+        detector, segmenter, replace(step.settings, token_mask=TokenMaskRule(tau=0.0, dilation=1))
+    )
+    assert step_key(wider) == step_key(step) and wider.record().config_hash != step.record().config_hash
+    grown = wider.load(step.dump(out.value)).token_masks
+    assert (grown >= loaded.token_masks).all() and grown.sum() > loaded.token_masks.sum()
+    assert not grown[[not r["has_target"] for r in loaded.rows]].any()  # no target: no object token
+    assert step.version == "1+1" and step_key(step).startswith("grounding-v1+1-")

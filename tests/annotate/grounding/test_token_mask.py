@@ -1,7 +1,8 @@
 """The pixel -> token rule against an independent reference (each cell's covered area integrated from the
 full-resolution mask, cell by cell, in source-pixel coordinates), and against lerobot's own
 `resize_with_pad_torch` run on the mask: a square camera, the 96x128 fixture camera and a 640x360 camera
-letterboxed as pi0 letterboxes it."""
+letterboxed as pi0 letterboxes it. The rule is the store contract's (`sam3d.schemas.grid`), which the
+grounding step calls directly."""
 
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from lerobot.policies.common.vla_utils import resize_with_pad_torch
 
-from sam3d.annotate.grounding.token_mask import token_cells, token_mask
+from sam3d.schemas.grid import token_cells, token_mask
 from sam3d.schemas.manifest import StudentGrid, TokenMaskRule
 
 GRID = StudentGrid()
@@ -78,7 +79,7 @@ def test_token_mask_matches_integrated_reference(shape, tau):
     for kind in ("blob", "noise"):
         mask = blob_mask(*shape, rng) if kind == "blob" else rng.random(shape) < 0.3
         ref = reference_coverage(mask)
-        got = token_mask(mask, rule, GRID).reshape(16, 16)
+        got = token_mask(mask, GRID, rule).reshape(16, 16)
         decided = np.abs(ref - tau) > 1e-6  # cells on the threshold itself are the slack's business
         want = (ref >= tau) & (ref > 0)
         assert np.array_equal(got[decided], want[decided]), f"{kind} mask, {shape}, tau {tau}"
@@ -88,7 +89,7 @@ def test_letterbox_640x360_matches_lerobot_and_pads_centred():
     h, w = 360, 640
     top, bottom, left, right = lerobot_geometry(h, w)
     assert (top, bottom, left, right) == (49, 175, 0, 224)  # 126 rows of image, 49 / 49 rows of padding
-    full = token_mask(np.ones((h, w), bool), TokenMaskRule(tau=0.5)).reshape(16, 16)
+    full = token_mask(np.ones((h, w), bool), GRID, TokenMaskRule(tau=0.5)).reshape(16, 16)
     # Rows 0-2 and 13-15 are pure padding; rows 3 ([42, 56) vs 49) and 12 ([168, 182) vs 175) are exactly
     # half image: at tau 0.5 every cell of them counts, whatever the float noise in the overlap sums
     # (schemas.grid's bare `>=` keeps 4 of row 3's 16 cells).
@@ -113,7 +114,7 @@ def test_coverage_agrees_with_lerobot_resize_of_the_mask(shape):
         pooled = resized[0, :, :, 0].numpy().reshape(16, 14, 16, 14).mean(axis=(1, 3))
         ours = reference_coverage(mask)
         assert np.abs(pooled - ours).mean() < 0.02
-        got = token_cells(mask, rule)
+        got = token_cells(mask, GRID, rule)
         padding_only = resize_with_pad_torch(torch.ones(1, h, w, 1), 224, 224)[0, :, :, 0].numpy()
         padding_only = padding_only.reshape(16, 14, 16, 14).max(axis=(1, 3)) == 0
         assert not got[padding_only].any()
@@ -127,24 +128,16 @@ def test_dilation_grows_by_cells_but_never_into_padding():
     h, w = 360, 640
     mask = np.zeros((h, w), bool)
     mask[0:20, 300:340] = True  # a small object on the top edge: row 3 of the grid only
-    plain = token_cells(mask, TokenMaskRule(tau=0.2))
+    plain = token_cells(mask, GRID, TokenMaskRule(tau=0.2))
     assert plain[3].any() and plain.sum(axis=1)[[0, 1, 2, 4]].sum() == 0
-    grown = token_cells(mask, TokenMaskRule(tau=0.2, dilation=1))
+    grown = token_cells(mask, GRID, TokenMaskRule(tau=0.2, dilation=1))
     assert grown[4].sum() > 0  # one cell down
     assert not grown[:3].any()  # never up into the padding rows
     cols = np.flatnonzero(plain[3])
     assert np.flatnonzero(grown[3]).tolist() == list(range(cols[0] - 1, cols[-1] + 2))
     assert (grown >= plain).all()
-    two = token_cells(mask, TokenMaskRule(tau=0.2, dilation=2))
+    two = token_cells(mask, GRID, TokenMaskRule(tau=0.2, dilation=2))
     assert two[5].any() and not two[6].any() and not two[:3].any()
-
-
-def test_no_target_and_shape_checks():
-    assert not token_mask(None).any() and token_mask(None).shape == (256,)
-    with pytest.raises(ValueError, match="frame is 96x128"):
-        token_mask(np.zeros((96, 96), bool), frame_shape=(96, 128))
-    with pytest.raises(ValueError, match="H x W"):
-        token_mask(np.zeros((2, 96, 96), bool))
 
 
 @settings(max_examples=40, deadline=None)
@@ -167,7 +160,7 @@ def test_rule_properties(h, w, seed, tau):
     assert math.isclose(cov.sum() * 196, canvas_area, rel_tol=1e-9, abs_tol=1e-6)
     content = cell_coverage(np.ones((h, w), bool), GRID)
     assert (cov <= content + 1e-9).all() and (cov >= 0).all()
-    cells = token_cells(mask, TokenMaskRule(tau=tau))
-    assert (token_cells(mask, TokenMaskRule(tau=min(1.0, tau + 0.2))) <= cells).all()
-    assert (token_cells(mask | (rng.random((h, w)) < 0.2), TokenMaskRule(tau=tau)) >= cells).all()
+    cells = token_cells(mask, GRID, TokenMaskRule(tau=tau))
+    assert (token_cells(mask, GRID, TokenMaskRule(tau=min(1.0, tau + 0.2))) <= cells).all()
+    assert (token_cells(mask | (rng.random((h, w)) < 0.2), GRID, TokenMaskRule(tau=tau)) >= cells).all()
     assert not cells[content == 0].any()

@@ -152,6 +152,37 @@ def test_unsupported_encoding_is_named(tmp_path, bag_episodes):
     assert info.value.topic == "/camera/wrist/image_raw" and "bayer_rggb8" in str(info.value)
 
 
+def test_plain_mcap_cdr_type_that_cannot_be_built(tmp_path):
+    """A ROS 2 CDR channel in a plain MCAP whose schema does not parse is listed with its problem and
+    refused only when asked for; the other channels still decode."""
+    from mcap.writer import Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    store = get_typestore(Stores.ROS2_HUMBLE)
+    path = tmp_path / "cdr.mcap"
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start(profile="", library="test")
+        text = w.register_channel(
+            "/text", "cdr", w.register_schema("std_msgs/msg/String", "ros2msg", b"string data")
+        )
+        broken = w.register_channel(
+            "/broken", "cdr", w.register_schema("pkg/msg/Broken", "ros2msg", b"int32[ ::: }")
+        )
+        hello = store.serialize_cdr(store.types["std_msgs/msg/String"]("hello"), "std_msgs/msg/String")
+        w.add_message(text, log_time=1, data=hello, publish_time=1)
+        w.add_message(broken, log_time=2, data=b"\0\1\0\0", publish_time=2)
+        w.finish()
+    with open_log([path]) as log:
+        assert log.topics["/broken"].problem.startswith(
+            "type pkg/msg/Broken could not be built from its definition"
+        )
+        assert [m.data.data for m in log.messages(["/text"])] == ["hello"]
+        with pytest.raises(IngestError, match="topic cannot be decoded") as info:
+            log.require(["/broken"])
+    assert info.value.topic == "/broken"
+
+
 def test_real_service_events_bag(shared_samples):
     folder = shared_samples / "ros2" / "topics_and_service_events_mcap"
     report = inspect_path(folder)  # opens, lists everything, and says which topics cannot be decoded

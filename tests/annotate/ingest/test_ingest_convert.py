@@ -216,7 +216,7 @@ def test_ingest_cli_imports_fast():
         [
             sys.executable,
             "-c",
-            "import sys, annotate.ingest.cli; "
+            "import sys, sam3d.annotate.ingest.cli; "
             "print(sorted(m for m in ('torch', 'lerobot', 'rosbags', 'mcap', 'cv2') if m in sys.modules))",
         ],
         capture_output=True,

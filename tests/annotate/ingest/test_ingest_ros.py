@@ -1,5 +1,6 @@
 """Bags and MCAP through the mapping: every storage form, both split modes, exact values back."""
 
+import pickle
 import shutil
 
 import numpy as np
@@ -195,6 +196,21 @@ def test_frame_sets_read_every_camera_in_one_pass(ros1_bag, bag_episodes):
     np.testing.assert_array_equal(picked[2][WRIST], bag_episodes[1].frames[WRIST][11])
     with pytest.raises(ValueError, match="ascending"):
         ep.frame_sets([4, 2])
+
+
+def test_episodes_pickle_and_repeated_frames_share_no_memory(ros1_bag, bag_episodes):
+    """An episode goes to a worker by pickle and reads its frames there (`ros_frames.WindowFrames`); a frame
+    asked for twice comes back twice, equal but never the same array."""
+    ep = pickle.loads(pickle.dumps(list(RosSource(ros1_bag.path, ros_mapping("gap")).episodes())[1]))
+    a, b, c = ep.frames(WRIST, [4, 4, 9])
+    np.testing.assert_array_equal(a, bag_episodes[1].frames[WRIST][4])
+    np.testing.assert_array_equal(c, bag_episodes[1].frames[WRIST][9])
+    np.testing.assert_array_equal(a, b)
+    assert not np.shares_memory(a, b)
+    first, again = ep.frame_sets([7, 7])
+    for key in ep.camera_keys:
+        np.testing.assert_array_equal(first[key], again[key])
+        assert not np.shares_memory(first[key], again[key])
 
 
 @pytest.mark.parametrize("compression", ["message", "file"])

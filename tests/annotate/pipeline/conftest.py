@@ -16,7 +16,7 @@ def tiny_models_home(tmp_path_factory) -> Path:
     no test (and no killed child process) pays for or races on the build."""
     home = tmp_path_factory.mktemp("sam3d_cache")
     os.environ["SAM3D_CACHE"] = str(home)
-    from sam3d.annotate.grounding.models import build_tiny
+    from sam3d.annotate.grounding.tiny import build_tiny
     from sam3d.annotate.pipeline.build import ensure_tiny_teacher
     from sam3d.annotate.pipeline.config import default_models_dir
 

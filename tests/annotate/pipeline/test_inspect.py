@@ -34,7 +34,7 @@ def _row(episode, cam: str, t: int, grid, with_tokens: bool = True) -> dict:
 
 
 def test_mask_overlay_sits_on_the_ground_truth_object(two_camera_episodes):
-    from sam3d.annotate.report import draw_frame
+    from sam3d.annotate.report.draw import draw_frame
     from sam3d.schemas.manifest import StudentGrid
 
     grid = StudentGrid()
@@ -54,7 +54,7 @@ def test_mask_overlay_sits_on_the_ground_truth_object(two_camera_episodes):
 
 
 def test_token_cells_drawn_over_the_masked_cells(two_camera_episodes):
-    from sam3d.annotate.report import _grid_rects
+    from sam3d.annotate.report.draw import grid_rects
     from sam3d.schemas import grid as gridlib
     from sam3d.schemas.manifest import StudentGrid
 
@@ -62,7 +62,7 @@ def test_token_cells_drawn_over_the_masked_cells(two_camera_episodes):
     ep = two_camera_episodes[0]
     for cam, vid in ep.frames.items():
         h, w = vid.shape[1:3]
-        rects = _grid_rects(h, w, grid)
+        rects = grid_rects(h, w, grid)
         valid = gridlib.valid_cells((h, w), grid).ravel()
         # Cells over the letterbox padding have no image under them: empty rectangles; the others tile
         # the frame exactly.

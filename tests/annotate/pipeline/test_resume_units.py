@@ -30,6 +30,9 @@ def test_cut_off_journal_line_is_dropped_then_the_run_resumes(tmp_path, small_da
     lines = (out / "journal.jsonl").read_text().splitlines(keepends=True)
     # A kill during the last episode's `done` append: its files are there, its line cut in the middle.
     (out / "journal.jsonl").write_text("".join(lines[:-1]) + lines[-1][: len(lines[-1]) // 2])
+    # And one during a step-cache write: a half-written temporary file under a unique name.
+    entry = next((out / "step_cache").glob("grounding-*/chunk-000/episode_000002-*.json"))
+    (entry.parent / f".{entry.stem}.k1ll3d.json.tmp").write_bytes(entry.read_bytes()[:10])
     assert verify_code(out) == 3
     code, output = annotate(str(small_dataset), "--out", str(out), "--preset", "tiny")
     assert code == 0, output

@@ -44,7 +44,7 @@ def test_console_script_prints_only_json_and_imports_no_model_code():
         [
             sys.executable,
             "-c",
-            "import sys, annotate.subtasks.cli; "
+            "import sys, sam3d.annotate.subtasks.cli; "
             "print(sorted(m for m in ('torch', 'transformers', 'lerobot', 'httpx') if m in sys.modules))",
         ],
         capture_output=True,

@@ -29,7 +29,7 @@ def test_step_over_the_lerobot_fixture(dataset, synthetic_episodes):
     assert inputs[0].action_names == ("dx", "dy", "dz", "grip") and inputs[0].spans == ()
     step = SubtaskStep()
     for inp, ep in zip(inputs, synthetic_episodes, strict=True):
-        rec = step.run(inp)
+        rec = step.subtasks(inp)
         assert rec.backend == "rules"
         assert [(s.target, s.destination) for s in rec.subtasks] == [tuple(p) for p in ep.targets]
         for sub, (start, end) in zip(rec.subtasks, ep.subtask_spans, strict=True):
@@ -41,7 +41,7 @@ def test_write_and_read_back_with_lerobot(dataset):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     step = SubtaskStep()
-    records = [step.run(i) for i in read_lerobot_episodes(dataset)]
+    records = [step.subtasks(i) for i in read_lerobot_episodes(dataset)]
     written = write_lerobot_language(dataset, records)
     assert written and all(p.is_file() for p in written)
     info = json.loads((dataset / "meta" / "info.json").read_text())
@@ -63,7 +63,7 @@ def test_write_and_read_back_with_lerobot(dataset):
         assert [(s.start, s.end, s.text) for s in spans[r.episode_index]] == [
             (s.start_frame, s.end_frame, s.text) for s in r.subtasks
         ]
-    again = [step.run(i) for i in read_lerobot_episodes(dataset)]
+    again = [step.subtasks(i) for i in read_lerobot_episodes(dataset)]
     two = [r for r in again if len(r.subtasks) == 2]
     assert two and all(r.assignment == "dataset_spans" for r in two)
     assert [r.subtasks for r in again] == [r.subtasks for r in records]
@@ -75,7 +75,7 @@ def test_rewrite_replaces_subtasks_and_keeps_other_rows(dataset):
     import pyarrow.parquet as pq
 
     step = SubtaskStep()
-    records = [step.run(i) for i in read_lerobot_episodes(dataset)]
+    records = [step.subtasks(i) for i in read_lerobot_episodes(dataset)]
     write_lerobot_language(dataset, records)
     (shard,) = sorted((dataset / "data").rglob("*.parquet"))
     table = pq.read_table(shard)
@@ -106,7 +106,7 @@ def test_rewrite_replaces_subtasks_and_keeps_other_rows(dataset):
 
 def test_bad_inputs_are_clear_and_write_nothing(dataset, tmp_path):
     step = SubtaskStep()
-    records = [step.run(i) for i in read_lerobot_episodes(dataset)]
+    records = [step.subtasks(i) for i in read_lerobot_episodes(dataset)]
     before = {p: p.read_bytes() for p in (dataset / "data").rglob("*.parquet")}
     with pytest.raises(LanguageWriteError, match=r"no episode\(s\) \[7\]"):
         write_lerobot_language(dataset, [records[0].model_copy(update={"episode_index": 7})])
@@ -128,11 +128,11 @@ def test_ingest_source_sees_the_written_subtasks_as_spans(dataset):
     from sam3d.annotate.ingest import open_source
 
     step = SubtaskStep()
-    records = {r.episode_index: r for r in (step.run(i) for i in read_lerobot_episodes(dataset))}
+    records = {r.episode_index: r for r in (step.subtasks(i) for i in read_lerobot_episodes(dataset))}
     write_lerobot_language(dataset, records.values())
     for ep in open_source(dataset).episodes():
         want = [(s.start_frame, s.end_frame, s.text) for s in records[ep.episode_index].subtasks]
         assert [(s.start, s.end, s.text) for s in ep.spans] == want
-        again = step.run(ep)
+        again = step.subtasks(ep)
         assert again.subtasks == records[ep.episode_index].subtasks
         assert again.assignment == ("dataset_spans" if len(want) > 1 else "single")

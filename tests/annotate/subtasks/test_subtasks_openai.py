@@ -182,7 +182,7 @@ def test_cache_one_call_per_instruction(chat_server, tmp_path):
     cache = SubtaskCache(tmp_path / "cache")
     for _ in range(2):
         step = SubtaskStep(decomposer=_decomposer(chat_server, cache=cache))
-        records = [step.run(ep) for ep in episodes]
+        records = [step.subtasks(ep) for ep in episodes]
         assert len(chat_server.seen) == 3
     assert {r.backend for r in records} == {"openai:test-model"}
     assert len(list((tmp_path / "cache").rglob("*.json"))) == 3

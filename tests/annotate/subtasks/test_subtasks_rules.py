@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 
 from sam3d.annotate.subtasks.decompose import DecompositionError, RuleDecomposer
+from sam3d.annotate.subtasks.phrases import is_direction, match_prep, singular
 from sam3d.annotate.subtasks.rules import RuleParseError, clean_phrase, decompose_rules
 
 DATA = Path(__file__).parent / "data"
@@ -161,3 +162,13 @@ def test_clean_phrase():
     assert clean_phrase("the bottom drawer of the cabinet") == "bottom drawer of the cabinet"
     assert clean_phrase("both the red block left") == "red block"
     assert clean_phrase("The Black Bowl".lower()) == "black bowl"
+
+
+def test_phrase_vocabulary_and_normalisation():
+    tokens = ["to", "the", "left", "of", "the", "plate"]
+    assert match_prep(tokens, 0) == (("to", "the", "left", "of"), "relation")  # the longest one wins
+    assert match_prep(tokens, 1) is None and match_prep(["into"], 0) == (("into",), "place")
+    assert is_direction(["the", "left", "side"]) and is_direction(["all", "the", "way"])
+    assert not is_direction(["the", "plate"])
+    words = ("knives", "cherries", "boxes", "pots", "glass")
+    assert [singular(w) for w in words] == ["knife", "cherry", "box", "pot", "glass"]

@@ -11,6 +11,7 @@ from sam3d.annotate.subtasks.temporal import (
     assign_frames,
     detect_gripper_events,
     frame_subtask_index,
+    gripper_channel,
     gripper_closed,
     proportional_spans,
     spans_from_cycles,
@@ -97,7 +98,7 @@ def test_direct_arrays_boundaries_within_two_frames():
 @pytest.mark.parametrize("source", ["action", "state"])
 def test_fixture_episodes_boundaries_within_two_frames(n_frames, seed, source):
     ep = make_episode(seed=seed, n_frames=n_frames, task=TWO_SUBTASK_TASK)
-    record = SubtaskStep().run(
+    record = SubtaskStep().subtasks(
         EpisodeInput(
             seed,
             ep.instruction,
@@ -119,7 +120,7 @@ def test_fixture_episodes_boundaries_within_two_frames(n_frames, seed, source):
 
 def test_fixture_episodes_through_the_session_fixture(synthetic_episodes):
     for i, ep in enumerate(synthetic_episodes):
-        rec = SubtaskStep().run(EpisodeInput(i, ep.instruction, ep.state, ep.action, ep.length))
+        rec = SubtaskStep().subtasks(EpisodeInput(i, ep.instruction, ep.state, ep.action, ep.length))
         assert len(rec.subtasks) == len(ep.subtask_spans)
         for sub, (start, _) in zip(rec.subtasks, ep.subtask_spans, strict=True):
             assert abs(sub.start_frame - start) <= 2
@@ -161,7 +162,7 @@ def test_dataset_spans_with_texts_take_precedence():
     from sam3d.annotate.subtasks.lerobot_language import LanguageSpan
 
     spans = (LanguageSpan(0, 11, "open the drawer"), LanguageSpan(12, 29, "put the cup in the drawer"))
-    rec = SubtaskStep().run(EpisodeInput(3, "tidy up", None, None, 30, spans=spans))
+    rec = SubtaskStep().subtasks(EpisodeInput(3, "tidy up", None, None, 30, spans=spans))
     assert rec.assignment == "dataset_spans"
     assert [(s.target, s.destination, s.start_frame, s.end_frame) for s in rec.subtasks] == [
         ("drawer", None, 0, 11),
@@ -173,12 +174,12 @@ def test_dataset_spans_with_texts_take_precedence():
         LanguageSpan(0, 11, "open the drawer"),
         LanguageSpan(12, 29, "put the cup in the drawer and put the spoon in the drawer"),
     )
-    rec = SubtaskStep().run(EpisodeInput(3, "tidy up", None, action, 30, spans=spans))
+    rec = SubtaskStep().subtasks(EpisodeInput(3, "tidy up", None, action, 30, spans=spans))
     assert [(s.target, s.start_frame) for s in rec.subtasks] == [("drawer", 0), ("cup", 12), ("spoon", 21)]
 
 
 def test_more_subtasks_than_frames_is_recorded():
-    rec = SubtaskStep().run(EpisodeInput(0, "put both the cup and the bowl in the sink", None, None, 1))
+    rec = SubtaskStep().subtasks(EpisodeInput(0, "put both the cup and the bowl in the sink", None, None, 1))
     assert len(rec.subtasks) == 1 and "kept the first 1" in rec.note
 
 
@@ -211,12 +212,52 @@ def test_step_pickles_and_memoises_per_instruction():
 
     step = SubtaskStep(decomposer=Counting())
     for i in range(6):
-        step.run(EpisodeInput(i, ["open the drawer", "close the drawer"][i % 2], None, None, 5))
+        step.subtasks(EpisodeInput(i, ["open the drawer", "close the drawer"][i % 2], None, None, 5))
     assert calls == ["open the drawer", "close the drawer"]
     plain = SubtaskStep()
-    plain.run(EpisodeInput(0, "open the drawer", None, None, 5))
+    plain.subtasks(EpisodeInput(0, "open the drawer", None, None, 5))
     clone = pickle.loads(pickle.dumps(plain))  # Ray/multiprocessing workers get the config, not the memo
     assert clone == plain and clone._memo == {} and len(plain._memo) == 1
     assert plain.config()["decomposer"] == {"backend": "rules", "rules_version": "1"}
     out = decompose_many(RuleDecomposer(), ["open the drawer", " open the drawer", "close it now"][:2])
     assert list(out) == ["open the drawer"]
+
+
+def test_step_over_the_pipeline_work_item_counts_llm_answers():
+    """`run(work)` is `subtasks(episode)` plus the LLM answers it asked for: every attempt of an
+    instruction new to the step, none for a memoised one or one the disk cache answered."""
+    from dataclasses import replace
+
+    from sam3d.annotate.pipeline.step import EpisodeWork, step_key
+    from sam3d.annotate.subtasks.decompose import Attempt, RuleDecomposer
+
+    class TwoAttempts(RuleDecomposer):
+        def decompose(self, instruction):
+            d = super().decompose(instruction)
+            attempts = (Attempt("{", "not JSON"), Attempt("[]", None))
+            return replace(d, attempts=attempts, cached=instruction.startswith("close"))
+
+    step = SubtaskStep(decomposer=TwoAttempts(), model_id="rules")
+
+    def work(i: int, text: str) -> EpisodeWork:
+        return EpisodeWork(EpisodeInput(i, text, None, None, 5), {}, (), 0)
+
+    first = step.run(work(0, "open the drawer"))
+    assert first.value == SubtaskStep().subtasks(EpisodeInput(0, "open the drawer", None, None, 5))
+    assert first.calls == {"llm": 2} and set(first.seconds) == {"llm"}
+    assert step.run(work(1, "open the drawer")).calls == {"llm": 0}  # memoised
+    assert step.run(work(2, "close the drawer")).calls == {"llm": 0}  # answered from the disk cache
+    assert step.load(step.dump(first.value)) == first.value
+    # What stores and step caches recorded before the pipeline's step and the stage's were one class.
+    rec = step.record()
+    assert (rec.name, rec.version, rec.model_ids, rec.weight_hashes) == ("subtasks", "1+1", ["rules"], {})
+    assert rec.config == step.config() and step_key(step).startswith("subtasks-v1+1-")
+
+
+def test_gripper_channel_of_a_channel_or_an_array():
+    arr = np.arange(12.0).reshape(4, 3)
+    np.testing.assert_array_equal(gripper_channel(arr), arr[:, -1])  # default: the last dimension
+    np.testing.assert_array_equal(gripper_channel(arr, 0), arr[:, 0])
+    np.testing.assert_array_equal(gripper_channel(arr[:, 1]), arr[:, 1])  # already a channel
+    assert gripper_channel(None) is None and gripper_channel(np.zeros((4, 0))) is None
+    assert gripper_channel(np.zeros((2, 2, 2))) is None

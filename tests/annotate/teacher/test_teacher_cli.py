@@ -51,7 +51,7 @@ def test_init_info_and_refusals(tmp_path):
 
 def _sam3d_ckpt(tmp_path, teacher_dir, drop=None):
     """A SAM 3D-layout Lightning pickle made from a teacher folder's tensors."""
-    from sam3d.annotate.teacher.weights import SAM3D_PREFIX as P
+    from sam3d.annotate.teacher.checkpoint import SAM3D_PREFIX as P
 
     sd = load_file(str(teacher_dir / "teacher.safetensors"))
     b = P + "module_list.0.backbone."

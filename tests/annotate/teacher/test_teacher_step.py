@@ -50,7 +50,7 @@ def test_step_streams_an_episode_into_a_store_that_verifies(tmp_path, tiny_teach
     ep, cams, masks, tms = episode_and_truth
     rec = Recording(ep)
     step = TeacherStep(tiny_teacher, TargetConfig(input_mode=mode, batch_size=3), GRID)
-    out = step.run(rec, tms, masks if mode == "crop" else None, cams)
+    out = step.targets(rec, tms, masks if mode == "crop" else None, cams)
     # One ascending decode per camera, only of frames with object tokens.
     assert sorted(c for c, _ in rec.calls) == sorted(cams)
     for c, idx in rec.calls:
@@ -131,8 +131,49 @@ def test_step_names_the_episode_frame_and_camera_of_bad_input(tiny_teacher, epis
     with pytest.raises(
         TeacherInputError, match=f"episode {ep.episode_index} frame 6 camera {cams[1]}: crop mode needs"
     ):
-        step.run(ep, tms, bad, cams)
+        step.targets(ep, tms, bad, cams)
     with pytest.raises(TeacherInputError, match="no token masks for camera"):
-        step.run(ep, {cams[0]: tms[cams[0]]}, None, cams)
+        step.targets(ep, {cams[0]: tms[cams[0]]}, None, cams)
     cfg = step.config()
     assert cfg["targets"]["input_mode"] == "crop" and cfg["weights_sha256"] == tiny_teacher.weights_sha256
+
+
+@pytest.mark.parametrize("mode", ["full", "crop"])
+def test_step_over_the_pipeline_work_item(tiny_teacher, episode_and_truth, mode):
+    """`run(work)` reads the grounding step's rows (crop mode: their RLE masks) and the frames the executor
+    decoded, and gives `targets`' answer as store rows, counting the camera-frames the teacher ran on."""
+    from sam3d.annotate.grounding.step import Grounded
+    from sam3d.annotate.pipeline.step import EpisodeWork
+
+    ep, cams, masks, tms = episode_and_truth
+    step = TeacherStep(tiny_teacher, TargetConfig(input_mode=mode, batch_size=4), GRID)
+    rows = []
+    for t in range(ep.length):
+        for c in cams:
+            has = bool(tms[c][t].any())
+            m = masks[c][t]
+            rle = codec.rle_encode(m) if has else []
+            rows.append(
+                dict(
+                    frame_index=t,
+                    camera=c,
+                    has_target=has,
+                    mask_rle=rle,
+                    mask_height=m.shape[0],
+                    mask_width=m.shape[1],
+                )
+            )
+    token_rows = np.stack([tms[c][t] for t in range(ep.length) for c in cams])
+    frames = {c: np.stack(list(ep.frames(c))) for c in cams}
+    work = EpisodeWork(
+        ep, frames, tuple(cams), 0, {"grounding": Grounded(rows, token_rows, [None] * len(rows))}
+    )
+    out = step.run(work)
+    want = step.targets(ep, tms, masks if mode == "crop" else None, cams)
+    assert out.calls == {"teacher": int(token_rows.any(axis=1).sum())} and set(out.seconds) == {"teacher"}
+    np.testing.assert_array_equal(out.value.token_masks, want.token_mask.reshape(-1, GRID.tokens_per_camera))
+    for got, ref in zip(out.value.tokens, want.row_tokens, strict=True):
+        np.testing.assert_array_equal(got, ref)
+    rec = step.record()
+    assert (rec.name, rec.version) == ("teacher", "1+1") and rec.config == step.config()
+    assert rec.weight_hashes == {tiny_teacher.info.name: tiny_teacher.weights_sha256}

@@ -6,6 +6,7 @@ condition embedder under `_base_models.condition_embedder.`, hub DINOv2 names, `
 from __future__ import annotations
 
 import argparse
+import hashlib
 
 import pytest
 import torch
@@ -14,7 +15,8 @@ from safetensors.torch import load_file, save_file
 
 from sam3d.annotate.teacher import PRESETS, TeacherError, TeacherModel, convert_checkpoint, load_teacher
 from sam3d.annotate.teacher.arch import ProjectionArch, ViTArch, build_backbone, llama_hidden_dim
-from sam3d.annotate.teacher.weights import SAM3D_PREFIX, write_random_teacher
+from sam3d.annotate.teacher.checkpoint import SAM3D_PREFIX
+from sam3d.annotate.teacher.weights import write_random_teacher
 
 P = SAM3D_PREFIX
 ARCH = PRESETS["tiny"]
@@ -354,3 +356,17 @@ def test_random_teacher_is_deterministic(tmp_path):
     assert all(torch.equal(a[k], b[k]) for k in a) and not torch.equal(a["idx_emb"], c["idx_emb"])
     with pytest.raises(TeacherError, match="unknown teacher preset"):
         write_random_teacher(tmp_path / "d", "huge")
+
+
+def test_random_teacher_bytes_are_the_same_in_every_process(tmp_path):
+    """The weights' sha256 is in the manifest and the teacher step's config hash: two processes writing the
+    same seed must write the same file (safetensors' metadata order varies per process with several keys)."""
+    import subprocess
+    import sys
+
+    code = "import sys; from sam3d.annotate.teacher.weights import write_random_teacher; write_random_teacher(sys.argv[1], 'tiny', seed=0)"
+    digests = set()
+    for i in range(4):
+        subprocess.run([sys.executable, "-c", code, str(tmp_path / f"t{i}")], check=True, timeout=300)
+        digests.add(hashlib.sha256((tmp_path / f"t{i}" / "teacher.safetensors").read_bytes()).hexdigest())
+    assert len(digests) == 1
