@@ -29,6 +29,7 @@ PRELOAD = [
     "sam3d.annotate.teacher.teacher",
     "pipeline_helpers",
 ]
+N_STARTUP_KILLS = 3  # of the 10: the others land after the store's manifest exists
 
 
 def annotate_child(dataset: str, out: str) -> None:
@@ -82,14 +83,25 @@ def test_sigkill_at_random_moments_then_resume(tmp_path, small_dataset, referenc
 
     rng = random.Random(20240609)
     phases = []
+    work = duration - (startup or 0.0)  # the episodes and the final verify, after the store exists
     for i in range(10):
         out = tmp_path / f"kill{i}"
-        # From half-way through start-up to the end, one random moment in each tenth of that span
-        # (stratified, so the kills spread over start-up, the episodes and the final verify).
-        lo = 0.5 * (startup or 0.0)
-        moment = lo + (i + rng.random()) / 10 * (duration - lo)
         p = start(out)
-        time.sleep(moment)
+        if i < N_STARTUP_KILLS:
+            # Start-up (model loading, the dataset opened, the store created): from half-way through it to
+            # its end, one random moment in each part of that span.
+            lo = 0.5 * (startup or 0.0)
+            moment = lo + (i + rng.random()) / N_STARTUP_KILLS * ((startup or 0.0) - lo)
+            time.sleep(moment)
+        else:
+            # The work itself: once this run has written its manifest (start-up times vary from run to run
+            # on a loaded machine, so a clock measured on another run would land most kills before it), one
+            # random moment in each part of the uninterrupted run's remaining time.
+            while p.is_alive() and not (out / "manifest.json").exists():
+                time.sleep(0.005)
+            j = i - N_STARTUP_KILLS
+            moment = (j + rng.random()) / (10 - N_STARTUP_KILLS) * work
+            time.sleep(moment)
         # ProcessLookupError: it finished first (forkserver children are reaped by the server).
         with contextlib.suppress(ProcessLookupError):
             os.kill(p.pid, signal.SIGKILL)
@@ -101,5 +113,5 @@ def test_sigkill_at_random_moments_then_resume(tmp_path, small_dataset, referenc
         assert p.exitcode == 0, f"resume after a kill at {moment:.2f} s ({phases[-1]}) failed"
         assert verify_code(out) == 0
         assert diff_stores(out, reference_store) == [], f"kill at {moment:.2f} s ({phases[-1]})"
-    # The kills must have hit the work itself, not only start-up: most land after the manifest.
+    # The kills must have hit the work itself, not only start-up.
     assert sum(ph.startswith("mid-run") for ph in phases) >= 3, phases
