@@ -358,15 +358,12 @@ def test_random_teacher_is_deterministic(tmp_path):
         write_random_teacher(tmp_path / "d", "huge")
 
 
-def test_random_teacher_bytes_are_the_same_in_every_process(tmp_path):
-    """The weights' sha256 is in the manifest and the teacher step's config hash: two processes writing the
-    same seed must write the same file (safetensors' metadata order varies per process with several keys)."""
-    import subprocess
-    import sys
-
-    code = "import sys; from sam3d.annotate.teacher.weights import write_random_teacher; write_random_teacher(sys.argv[1], 'tiny', seed=0)"
+def test_random_teacher_bytes_are_the_same_in_every_write(tmp_path):
+    """The weights' sha256 is in the manifest and the teacher step's config hash: every write of the same
+    seed must give the same file. (safetensors keeps metadata in a hash map whose order changes from map to
+    map, in one process too, so a second metadata key made the bytes one of two.)"""
     digests = set()
-    for i in range(4):
-        subprocess.run([sys.executable, "-c", code, str(tmp_path / f"t{i}")], check=True, timeout=300)
-        digests.add(hashlib.sha256((tmp_path / f"t{i}" / "teacher.safetensors").read_bytes()).hexdigest())
+    for i in range(8):
+        folder = write_random_teacher(tmp_path / f"t{i}", "tiny", seed=0)
+        digests.add(hashlib.sha256((folder / "teacher.safetensors").read_bytes()).hexdigest())
     assert len(digests) == 1
