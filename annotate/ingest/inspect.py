@@ -18,7 +18,8 @@ from sam3d.annotate.ingest.base import IngestError
 from sam3d.annotate.ingest.fields import header_stamp_ns
 from sam3d.annotate.ingest.images import decode_image_message
 from sam3d.annotate.ingest.mapping import Mapping, mapping_from_dict, render_mapping
-from sam3d.annotate.ingest.messages import MessageLog, is_bag_path, open_log
+from sam3d.annotate.ingest.message_log import MessageLog
+from sam3d.annotate.ingest.messages import is_bag_path, open_log
 
 IMAGE_TYPES = (
     "sensor_msgs/msg/Image",

@@ -18,22 +18,8 @@ from pathlib import Path
 
 from sam3d.annotate.ingest.base import IngestError
 from sam3d.annotate.ingest.mcap_log import McapLog
-from sam3d.annotate.ingest.message_log import Message, MessageLog, TopicInfo
+from sam3d.annotate.ingest.message_log import MessageLog
 from sam3d.annotate.ingest.rosbags_log import RosbagsLog
-
-# The readers and their types are importable from here, where the rest of ingest and its users find them.
-
-__all__ = [
-    "BAG_SUFFIXES",
-    "McapLog",
-    "Message",
-    "MessageLog",
-    "RosbagsLog",
-    "TopicInfo",
-    "is_bag_path",
-    "mcap_profile",
-    "open_log",
-]
 
 BAG_SUFFIXES = (".bag", ".db3", ".mcap")
 

@@ -19,7 +19,8 @@ from sam3d.annotate.ingest.base import Episode, IngestError, SkippedEpisode, che
 from sam3d.annotate.ingest.fields import header_stamp_ns, text_of, vector_of
 from sam3d.annotate.ingest.images import decode_image_message
 from sam3d.annotate.ingest.mapping import Mapping, VectorMap
-from sam3d.annotate.ingest.messages import MessageLog, is_bag_path, open_log
+from sam3d.annotate.ingest.message_log import MessageLog
+from sam3d.annotate.ingest.messages import is_bag_path, open_log
 from sam3d.annotate.ingest.ros_frames import WindowFrames
 from sam3d.annotate.ingest.sync import check_monotonic, median_rate, reconcile, synchronise
 

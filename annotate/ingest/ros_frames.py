@@ -12,7 +12,8 @@ import numpy as np
 
 from sam3d.annotate.ingest.base import IngestError
 from sam3d.annotate.ingest.images import decode_image_message
-from sam3d.annotate.ingest.messages import MessageLog, open_log
+from sam3d.annotate.ingest.message_log import MessageLog
+from sam3d.annotate.ingest.messages import open_log
 
 
 @dataclass(frozen=True)
