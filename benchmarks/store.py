@@ -244,7 +244,7 @@ def parity(tmp: Path) -> bool:
     masks = [ep.masks[c][ep.target_of_frame(t)][t] for t in range(ep.length) for c in cams]
     tms = np.stack([token_mask(m, GRID, TokenMaskRule()) for m in masks])
     t0 = time.perf_counter()
-    out = teacher.targets(frames, tms, GRID, TargetConfig(batch_size=6))
+    out = teacher.targets(frames, tms, GRID, TargetConfig(preset="dinov2-full", batch_size=6))
     print(f"# tiny teacher: {len(frames)} frames in {time.perf_counter() - t0:.1f}s")
     # The reference path: dense 37x37 tokens -> interpolate -> normalise, one frame at a time.
     ref = np.zeros((len(frames), 256, teacher.dim), np.float32)

@@ -8,6 +8,7 @@ arithmetic so token masks line up with the tokens the student sees; padded cells
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -61,16 +62,39 @@ SLACK = 1e-9
 
 def token_cells(mask: np.ndarray, grid: StudentGrid, rule: TokenMaskRule) -> np.ndarray:
     """`H W` bool -> `grid_h grid_w` bool: cells covered >= tau (and more than nothing, so tau = 0 means any
-    overlap), grown by `rule.dilation` cells (a 3x3 square, that many times), never onto cells that show
-    only letterbox padding."""
+    overlap). When the mask is non-empty but no cell reaches tau (an object smaller than about half a cell)
+    and `rule.fallback` is "best-covered", the best-covered cell(s) and every cell covered at least
+    `rule.fallback_floor` become its tokens instead: a detected object never goes without tokens. Then grown
+    by `rule.dilation` cells (a 3x3 square, that many times), never onto cells that show only letterbox
+    padding."""
+    return _token_cells(mask, grid, rule)[0]
+
+
+def _token_cells(mask: np.ndarray, grid: StudentGrid, rule: TokenMaskRule) -> tuple[np.ndarray, bool]:
+    """(cells, whether the small-object fallback chose them)."""
     cov = cell_coverage(mask, grid)
     cells = (cov >= rule.tau - SLACK) & (cov > SLACK)
+    fallback = False
+    if not cells.any() and rule.fallback == "best-covered":
+        best = float(cov.max(initial=0.0))
+        if best > SLACK:  # the mask covers some image: take its best cells
+            cells = (cov >= best - SLACK) | ((cov >= rule.fallback_floor - SLACK) & (cov > SLACK))
+            fallback = True
     if rule.dilation:
         from scipy.ndimage import binary_dilation
 
         cells = binary_dilation(cells, iterations=rule.dilation, structure=np.ones((3, 3), bool))
         cells &= valid_cells(mask.shape, grid)
-    return cells
+    return cells, fallback
+
+
+def is_small_object(mask: np.ndarray, grid: StudentGrid, rule: TokenMaskRule) -> bool:
+    """True when `mask` is non-empty but covers no cell by `rule.tau`: the frame's tokens come from the
+    small-object fallback (or, with `fallback="none"`, it has none). What `frames_small_object` counts."""
+    if not np.asarray(mask, bool).any():
+        return False
+    cov = cell_coverage(mask, grid)
+    return not ((cov >= rule.tau - SLACK) & (cov > SLACK)).any()
 
 
 def token_mask(mask: np.ndarray, grid: StudentGrid, rule: TokenMaskRule) -> np.ndarray:
@@ -78,6 +102,29 @@ def token_mask(mask: np.ndarray, grid: StudentGrid, rule: TokenMaskRule) -> np.n
     return token_cells(mask, grid, rule).ravel()
 
 
+def empty_target_rows(table) -> list[int]:
+    """Row numbers of a frame table (a pyarrow Table or a mapping of columns, `FRAME_ROWS_SCHEMA`) whose
+    `has_target` is true and whose token mask is empty: a detected object without supervision, which the
+    store contract forbids (`sam3d verify` reports it)."""
+    cols = table if isinstance(table, Mapping) else table.to_pydict()
+    has, bits = cols["has_target"], cols["token_mask"]
+    return [i for i, (h, b) in enumerate(zip(has, bits, strict=True)) if h and not any(b)]
+
+
 def valid_cells(shape: tuple[int, int], grid: StudentGrid) -> np.ndarray:
     """`grid_h grid_w` bool: cells that hold any image (not only letterbox padding)."""
     return cell_coverage(np.ones(shape, bool), grid) > 0
+
+
+def small_object_count(rows, grid: StudentGrid, rule: TokenMaskRule) -> int:
+    """How many frame rows (dicts of `FRAME_ROWS_SCHEMA`, e.g. the grounding step's) have a target whose
+    mask covers no cell by tau: the rows whose tokens the small-object fallback made (`frames_small_object`
+    in the annotate summary)."""
+    from sam3d.schemas import codec
+
+    n = 0
+    for row in rows:
+        if row["has_target"] and row["mask_rle"]:
+            mask = codec.rle_decode(row["mask_rle"], (row["mask_height"], row["mask_width"]))
+            n += is_small_object(mask, grid, rule)
+    return n

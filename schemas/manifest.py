@@ -11,7 +11,7 @@ import json
 from datetime import UTC, datetime
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_serializer, model_validator
 
 from sam3d.schemas.version import FORMAT_VERSION, parse_version
 
@@ -71,28 +71,69 @@ class StudentGrid(_Model):
 
 
 class TeacherSpec(_Model):
-    """The frozen teacher whose tokens are the alignment targets."""
+    """The frozen teacher whose tokens are the alignment targets, and how its input was made.
+
+    Fields added after format 1.0 default to what every 1.0 store did (the whole frame, the image alone)."""
 
     name: str = Field(description="e.g. 'sam3d-dinov2-vitl14-reg4' or 'dinov2-vitl14-reg4' (public DINOv2).")
     weights_sha256: str = Field(description="sha256 of the safetensors file the teacher was loaded from.")
     block: int = Field(description="Transformer block whose output gives the tokens (1-based; 24 = last).")
     input_size: int = Field(518, description="Teacher input resolution in pixels (square).")
-    dim: int = Field(description="D_T, the token width (1024 for ViT-L).")
+    dim: int = Field(description="D_T, the token width (1024 for ViT-L; twice that for image+mask concat).")
     patch_grid: int = Field(37, description="Teacher patch grid side before resampling (518 / 14 = 37).")
-    input_mode: Literal["full", "crop"] = "full"
-    projection: bool = Field(False, description="SAM 3D's learned projection + index embedding applied.")
+    input_mode: Literal["full", "crop"] = Field(
+        "full",
+        description="crop: SAM 3D's `crop_around_mask_with_padding` (the mask's box x crop_factor, square, "
+        "zero-padded out of frame) resized to input_size; full: the whole frame padded to a square.",
+    )
+    crop_factor: float | None = Field(
+        None, description="SAM 3D's box_size_factor of the crop (1.2); None in full mode."
+    )
+    inputs: Literal["image", "image+mask"] = Field(
+        "image",
+        description="image: the RGB branch (module_list.0) alone; image+mask: also SAM 3D's mask branch "
+        "(module_list.1) on the binary mask, combined per token as `combine` says.",
+    )
+    combine: Literal["concat"] | None = Field(
+        None,
+        description="image+mask: concat = each branch's token L2-normalised, concatenated and scaled by "
+        "1/sqrt(2) (unit norm, D_T = 2 x the width); None with the image alone.",
+    )
+    projection: bool = Field(
+        False,
+        description="SAM 3D's learned projection (projection_nets[branch]) + idx_emb[group] applied.",
+    )
+    preset: str | None = Field(None, description="The named target preset, when one was used.")
     resample: Literal["bilinear"] = "bilinear"
     antialias: bool = False
     normalized: Literal[True] = Field(True, description="Targets are L2-normalised per token before storing.")
 
 
 class TokenMaskRule(_Model):
-    """How a pixel mask becomes a token mask on the student grid."""
+    """How a pixel mask becomes a token mask on the student grid (`sam3d.schemas.grid.token_cells`)."""
 
     tau: float = Field(
         0.5, ge=0.0, le=1.0, description="A cell is an object token when the mask covers >= tau of it."
     )
     dilation: int = Field(0, ge=0, description="Cells of dilation applied to the token mask (0 = none).")
+    fallback: Literal["best-covered", "none"] = Field(
+        "best-covered",
+        description="A non-empty mask that covers no cell by tau: best-covered = its best-covered cell(s) and "
+        "every cell covered >= fallback_floor become its tokens; none = it gets no tokens (format 1.0).",
+    )
+    fallback_floor: float = Field(
+        0.25, ge=0.0, le=1.0, description="Coverage floor of the fallback (cells at or above it are kept)."
+    )
+
+    @model_serializer(mode="wrap")
+    def _legacy_form(self, handler):
+        # The 1.0 rule had no fallback; dumped without the new keys it hashes (in the grounding step's
+        # config) exactly as 1.0 stores recorded it.
+        d = handler(self)
+        if self.fallback == "none":
+            d.pop("fallback", None)
+            d.pop("fallback_floor", None)
+        return d
 
 
 class TokenPackSpec(_Model):
@@ -143,6 +184,16 @@ class Manifest(_Model):
     token_mask: TokenMaskRule = TokenMaskRule()
     token_pack: TokenPackSpec = TokenPackSpec()
     steps: list[StepRecord] = Field(default_factory=list)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _legacy_rule(cls, data: Any) -> Any:
+        # A manifest read from JSON whose token-mask rule has no `fallback` key predates the fallback (or
+        # was made with it off): it had none. Rules built in code get the new default.
+        rule = data.get("token_mask") if isinstance(data, dict) else None
+        if isinstance(rule, dict) and "fallback" not in rule:
+            data = dict(data, token_mask=dict(rule, fallback="none"))
+        return data
 
     @field_validator("format_version")
     @classmethod

@@ -114,15 +114,33 @@ class SamProjection(nn.Module):
         return self.w2(F.silu(self.w1(x)) * self.w3(x))
 
 
-class TeacherModel(nn.Module):
-    """Backbone plus optional SAM 3D projection. `forward(images B 3 S S, group)` -> patch tokens `B G*G D`
-    (CLS and registers dropped, raster order); with `group` set, SAM 3D's projection and `idx_emb[group]`
-    are applied, else the backbone's normed last-block tokens are returned as they are."""
+@dataclass(frozen=True)
+class MaskBranchArch:
+    """SAM 3D's mask branch: `module_list.1` (a DINOv2 of the same architecture run on the binary mask) and
+    its `projection_nets.1`. `shared_backbone`: the checkpoint's mask backbone is bit-identical to the RGB
+    one, so the folder stores it once (SAM 3D freezes both from the same public DINOv2)."""
 
-    def __init__(self, arch: ViTArch, projection: ProjectionArch | None = None):
+    shared_backbone: bool = False
+    projection: bool = True
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+class TeacherModel(nn.Module):
+    """Backbone plus optional SAM 3D projection and mask branch. `forward(images B 3 S S, group, branch)` ->
+    patch tokens `B G*G D` (CLS and registers dropped, raster order) of the `image` branch (module_list.0)
+    or the `mask` branch (module_list.1); with `group` set, that branch's SAM 3D projection
+    (projection_nets.0 / .1) and `idx_emb[group]` are applied, else the backbone's normed last-block tokens
+    are returned as they are."""
+
+    def __init__(
+        self, arch: ViTArch, projection: ProjectionArch | None = None, mask: MaskBranchArch | None = None
+    ):
         super().__init__()
         self.arch = arch
         self.projection_arch = projection
+        self.mask_arch = mask
         self.backbone = build_backbone(arch)
         if projection is not None:
             self.projection = SamProjection(arch.embed_dim, projection.hidden_dim)
@@ -130,13 +148,33 @@ class TeacherModel(nn.Module):
         else:
             self.projection = None
             self.register_parameter("idx_emb", None)
+        # Registered after the image branch, so a random teacher's image weights do not depend on it.
+        self.mask_backbone = None
+        self.mask_projection = None
+        if mask is not None:
+            if not mask.shared_backbone:
+                self.mask_backbone = build_backbone(arch)
+            if mask.projection:
+                if projection is None:
+                    raise ValueError("a mask-branch projection needs the image branch's projection arch")
+                self.mask_projection = SamProjection(arch.embed_dim, projection.hidden_dim)
 
-    def forward(self, images: torch.Tensor, group: int | None = None) -> torch.Tensor:
-        tokens = self.backbone.forward_features(images)[:, self.arch.num_prefix_tokens :]
+    def forward(self, images: torch.Tensor, group: int | None = None, branch: str = "image") -> torch.Tensor:
+        if branch == "image":
+            backbone, projection = self.backbone, self.projection
+        elif branch == "mask":
+            if self.mask_arch is None:
+                raise ValueError("this teacher has no SAM 3D mask branch (module_list.1)")
+            backbone = self.backbone if self.mask_backbone is None else self.mask_backbone
+            projection = self.mask_projection
+        else:
+            raise ValueError(f"unknown teacher branch {branch!r}")
+        tokens = backbone.forward_features(images)[:, self.arch.num_prefix_tokens :]
         if group is not None:
-            if self.projection is None:
+            if projection is None:
                 raise ValueError(
-                    "this teacher has no SAM 3D projection (converted without it, or public DINOv2)"
+                    f"this teacher has no SAM 3D projection for its {branch} branch (converted without it, "
+                    "or public DINOv2)"
                 )
-            tokens = self.projection(tokens) + self.idx_emb[group]
+            tokens = projection(tokens) + self.idx_emb[group]
         return tokens

@@ -4,7 +4,8 @@ off the tensor shapes, and the key and shape checks every conversion and load go
 Layouts read:
 - SAM 3D `ss_generator.ckpt` (a Lightning pickle, weights under `state_dict`) or the same tensors as
   `.safetensors`: `_base_models.condition_embedder.module_list.0.backbone.<hub DINOv2 names>`,
-  `...projection_nets.0.{0: LayerNorm, 1: w1/w2/w3}`, `...idx_emb`.
+  `...projection_nets.0.{0: LayerNorm, 1: w1/w2/w3}`, `...idx_emb`; the mask branch under `module_list.1.backbone.`
+  and `projection_nets.1.` (`module_list.2` and `projection_nets.2`, the point map's, are not used).
 - Public DINOv2 with registers: torch hub layout (`dinov2_vitl14_reg4_pretrain.pth`, a pickle) or timm's
   (`timm/vit_large_patch14_reg4_dinov2.lvd142m` `model.safetensors`, loadable directly).
 """
@@ -25,6 +26,8 @@ from sam3d.errors import UserError
 SAM3D_PREFIX = "_base_models.condition_embedder."
 SAM3D_BACKBONE = SAM3D_PREFIX + "module_list.0.backbone."
 SAM3D_PROJECTION = SAM3D_PREFIX + "projection_nets.0."
+SAM3D_MASK_BACKBONE = SAM3D_PREFIX + "module_list.1.backbone."  # the mask branch (binary mask input)
+SAM3D_MASK_PROJECTION = SAM3D_PREFIX + "projection_nets.1."
 SAM3D_IDX_EMB = SAM3D_PREFIX + "idx_emb"
 # SAM 3D's `nn.Sequential(LayerNorm, FeedForward)` -> our `SamProjection`.
 PROJECTION_KEYS = {

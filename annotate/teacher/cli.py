@@ -44,6 +44,7 @@ class ConvertConfig:
     source: Source = "sam3d"
     trust_pickle: bool = False
     projection: bool = True
+    mask_branch: bool = True
     preset: Preset | None = None
     num_heads: int | None = None
     name: str | None = None
@@ -56,6 +57,7 @@ class InitConfig:
     preset: Preset = "tiny"
     seed: int = 0
     projection: bool = True
+    mask_branch: bool = True
     overwrite: bool = False
 
 
@@ -75,6 +77,7 @@ def run_convert(config: ConvertConfig) -> Path:
         source=config.source,
         trust_pickle=config.trust_pickle,
         projection=config.projection,
+        mask_branch=config.mask_branch,
         preset=config.preset,
         num_heads=config.num_heads,
         name=config.name,
@@ -87,19 +90,44 @@ def run_init(config: InitConfig) -> Path:
 
     if (config.out / TEACHER_WEIGHTS).exists() and not config.overwrite:
         raise TeacherError(f"{config.out} already holds a teacher; pass --overwrite to replace it")
-    return write_random_teacher(config.out, config.preset, seed=config.seed, projection=config.projection)
+    return write_random_teacher(
+        config.out,
+        config.preset,
+        seed=config.seed,
+        projection=config.projection,
+        mask_branch=config.mask_branch,
+    )
+
+
+# SAM 3D's names for the parts a teacher folder may hold.
+PART_NAMES = {
+    "image_backbone": "module_list.0 (RGB DINOv2)",
+    "image_projection": "projection_nets.0",
+    "idx_emb": "idx_emb",
+    "mask_backbone": "module_list.1 (mask DINOv2)",
+    "mask_projection": "projection_nets.1",
+}
 
 
 def describe(path: Path) -> dict:
-    """What `sam3d teacher info` prints: name, architecture, projection, provenance, weights hash."""
+    """What `sam3d teacher info` prints: name, architecture, the SAM 3D parts it holds and the target
+    settings they allow, provenance, weights hash."""
+    from sam3d.annotate.teacher.teacher import Teacher
     from sam3d.annotate.teacher.weights import load_teacher_model
 
     model, info, sha = load_teacher_model(path)
+    parts = Teacher(model, info, sha).parts()
     return {
         "path": str(path),
         "name": info.name,
         "arch": info.arch.to_dict(),
         "projection": info.projection.to_dict() if info.projection else None,
+        "mask_branch": info.mask.to_dict() if info.mask else None,
+        "parts": parts,
+        "modes": {
+            "inputs": ["image"] + (["image+mask"] if parts["mask_backbone"] else []),
+            "projection": [False] + ([True] if parts["image_projection"] else []),
+        },
         "parameters": sum(p.numel() for p in model.parameters()),
         "weights_sha256": sha,
         "source": info.source,
@@ -135,6 +163,13 @@ def convert_cmd(
             "separate tensors, so targets can be made with or without them."
         ),
     ] = ConvertConfig.projection,
+    mask_branch: Annotated[
+        bool,
+        typer.Option(
+            help="Keep SAM 3D's mask branch (module_list.1, and projection_nets.1 with --projection) for "
+            "--teacher-inputs image+mask; stored once when bit-identical to the RGB backbone."
+        ),
+    ] = ConvertConfig.mask_branch,
     preset: Annotated[
         Preset | None,
         typer.Option(
@@ -151,13 +186,26 @@ def convert_cmd(
     overwrite: Overwrite = ConvertConfig.overwrite,
 ) -> None:
     """Convert a checkpoint into a teacher folder (the only command that may open a pickle)."""
-    cfg = ConvertConfig(checkpoint, out, source, trust_pickle, projection, preset, num_heads, name, overwrite)
+    cfg = ConvertConfig(
+        checkpoint, out, source, trust_pickle, projection, mask_branch, preset, num_heads, name, overwrite
+    )
     with user_errors():
         path = run_convert(cfg)
     info = describe(path)
     typer.echo(
         f"wrote {path}: {info['name']}, {info['parameters'] / 1e6:.1f}M parameters, "
-        f"projection {'kept' if info['projection'] else 'none'}, sha256 {info['weights_sha256'][:16]}"
+        f"projection {'kept' if info['projection'] else 'none'}, mask branch "
+        f"{_mask_text(info['mask_branch'])}, sha256 {info['weights_sha256'][:16]}"
+    )
+
+
+def _mask_text(mask: dict | None) -> str:
+    if mask is None:
+        return "none"
+    return (
+        "kept (backbone "
+        + ("shared: bit-identical to the RGB one" if mask["shared_backbone"] else "own")
+        + ")"
     )
 
 
@@ -171,11 +219,14 @@ def init_cmd(
     projection: Annotated[
         bool, typer.Option(help="Include a random SAM 3D projection.")
     ] = InitConfig.projection,
+    mask_branch: Annotated[
+        bool, typer.Option(help="Include a random SAM 3D mask branch (its own backbone).")
+    ] = InitConfig.mask_branch,
     overwrite: Overwrite = InitConfig.overwrite,
 ) -> None:
     """Write a teacher folder with random weights of the real architecture (never for real targets)."""
     with user_errors():
-        path = run_init(InitConfig(out, preset, seed, projection, overwrite))
+        path = run_init(InitConfig(out, preset, seed, projection, mask_branch, overwrite))
     typer.echo(f"wrote {path}: random {preset} teacher (seed {seed})")
 
 
@@ -198,6 +249,16 @@ def info_cmd(
     )
     typer.echo(
         f"  SAM 3D projection: {'hidden ' + str(info['projection']['hidden_dim']) if info['projection'] else 'none'}"
+    )
+    typer.echo(f"  mask branch: {_mask_text(info['mask_branch'])}")
+    typer.echo(
+        "  SAM 3D parts: "
+        + ", ".join(f"{PART_NAMES[k]} {'yes' if v else 'no'}" for k, v in info["parts"].items())
+    )
+    m = info["modes"]
+    typer.echo(
+        f"  usable: --teacher-inputs {'|'.join(m['inputs'])}, --teacher-projection "
+        f"{'on|off' if True in m['projection'] else 'off only'}"
     )
     typer.echo(f"  parameters {info['parameters']:,}  sha256 {info['weights_sha256']}")
     typer.echo(f"  source {json.dumps(info['source'])}")

@@ -18,7 +18,8 @@ those of `torch.nn.functional.interpolate(mode="bilinear", align_corners=False)`
 triangle filter widened to the output cell size, truncated and renormalised at the borders). Teacher rows
 and columns whose centre lies outside the frame (the `full` window's padding, the `crop` window's
 out-of-frame part) are dropped first: positions are clamped to the kept range, as `interpolate` clamps to
-its input's edges. When the window and the student's grid cover the same square (a square frame in
+its input's edges; a student cell whose centre lies outside a `crop` window takes the window's nearest
+tokens the same way, so every object cell gets a target. When the window and the student's grid cover the same square (a square frame in
 `full` mode), the matrices equal `interpolate`'s from G to 16 exactly, which the tests check.
 """
 
@@ -144,9 +145,8 @@ def resampling(
     scale_x = grid.patch_size * (w / lb.resized_w) / cell
     rows = axis_matrix(u, g, (int(keep_r[0]), int(keep_r[-1]) + 1), scale_y, antialias)
     cols = axis_matrix(v, g, (int(keep_c[0]), int(keep_c[-1]) + 1), scale_x, antialias)
+    # Every cell that shows image gets a target: a cell whose centre lies outside a crop window takes the
+    # window's nearest kept tokens (positions are clamped), so no object cell of a small object, whose
+    # cells reach past its 1.2x box, is ever left without one.
     valid = valid_cells((h, w), grid)
-    # A cell is covered by the window when its centre lies inside it (always, in full mode).
-    inside_r = (ys >= window.y0) & (ys < window.y0 + window.side)
-    inside_c = (xs >= window.x0) & (xs < window.x0 + window.side)
-    valid = valid & inside_r[:, None] & inside_c[None, :]
     return Resampling(rows.astype(np.float32), cols.astype(np.float32), valid.ravel())

@@ -54,7 +54,7 @@ class EpisodeTargets:
 @dataclass(frozen=True)
 class TeacherTokens:
     """`run`'s value: per store row (frame, camera order) its `k_i D_T` float32 targets, and the `R L` bool
-    token masks the rows are stored with (crop mode may drop cells outside the crop window)."""
+    token masks the rows are stored with (the grounding step's: every object cell gets a target)."""
 
     tokens: list[np.ndarray]
     token_masks: np.ndarray
@@ -77,8 +77,15 @@ class TeacherStep:
 
     def config(self) -> dict[str, Any]:
         """The step's settings, as recorded in the manifest's StepRecord."""
+        targets = dataclasses.asdict(self.target_config)
+        # Keys added after format 1.0 are left out at the values every 1.0 store had (the image alone, no
+        # preset), so a run with 1.0's settings records 1.0's config and hash.
+        if targets["inputs"] == "image":
+            del targets["inputs"]
+        if targets["preset"] is None:
+            del targets["preset"]
         return {
-            "targets": dataclasses.asdict(self.target_config),
+            "targets": targets,
             "grid": self.grid.model_dump(),
             "teacher": self.teacher.info.name,
             "weights_sha256": self.teacher.weights_sha256,
@@ -97,7 +104,7 @@ class TeacherStep:
         per_cam = g.token_masks.reshape(-1, n_v, g.token_masks.shape[-1])  # T V L: rows are (frame, camera)
         token_masks = {c: per_cam[:, v] for v, c in enumerate(cams)}
         masks = None
-        if self.target_config.input_mode == "crop":
+        if self.target_config.needs_masks:
             masks = {c: [None] * len(per_cam) for c in cams}
             for row in g.rows:
                 if row["has_target"]:
@@ -124,7 +131,7 @@ class TeacherStep:
         masks: Mapping[str, Sequence[np.ndarray | None]] | None = None,
         cameras: Sequence[str] | None = None,
     ) -> EpisodeTargets:
-        """token_masks: camera -> `T L` bool; masks: camera -> T pixel masks `H W` (crop mode); cameras: the
+        """token_masks: camera -> `T L` bool; masks: camera -> T pixel masks `H W` (crop mode, image+mask); cameras: the
         student's order (default: the episode's). Frames are decoded as they are needed."""
         cams = tuple(cameras or episode.camera_keys)
         return self._targets(
@@ -153,7 +160,8 @@ class TeacherStep:
         need = [(t, v) for t in range(n_t) for v, c in enumerate(cams) if tm[c][t].any()]
         # One ascending pass per camera, consumed in (frame, camera) order as batches fill.
         streams = {c: frames(c, [t for t, v in need if cams[v] == c]) for c in cams}
-        row_tokens = [np.zeros((0, self.teacher.dim), np.float32) for _ in range(n_t * n_v)]
+        d = self.teacher.target_dim(self.target_config)
+        row_tokens = [np.zeros((0, d), np.float32) for _ in range(n_t * n_v)]
         out_mask = np.zeros((n_t, n_v, n_l), bool)
         windows: list[tuple[int, int, int, int] | None] = [None] * (n_t * n_v)
         bs = self.target_config.batch_size

@@ -1,19 +1,28 @@
 """The teacher's public interface: frames and token masks in, the seed's alignment targets out.
 
     teacher = load_teacher("teacher/", device="cuda")                 # a folder from `sam3d teacher convert`
-    out = teacher.targets(frames, token_masks, StudentGrid(), TargetConfig(input_mode="full"))
+    out = teacher.targets(frames, token_masks, StudentGrid(), TargetConfig(), masks)
     out.tokens[i]          # k_i x D_T float32, unit rows: frame i's object tokens in raster order
     out.token_mask[i]      # L bool: the object cells those rows belong to (the store row's token mask)
 
-Targets follow the seed exactly: the teacher's last-block tokens (SAM 3D's DINOv2 output, optionally
-through SAM 3D's projection), the global and register tokens dropped, the 37 x 37 grid resized to the
-student's 16 x 16 by bilinear interpolation (geometry in `sam3d.annotate.teacher.geometry`), L2-normalised per
-token, object tokens only. Frames are batched whatever camera they come from (every input is resized to
-518 px); frames without object tokens never reach the network.
+By default (`TargetConfig()`, preset `sam3d`) the teacher sees what SAM 3D's generator sees of the object:
+the image cropped around its mask as SAM 3D crops it (`crop_around_mask_with_padding`, the mask box x 1.2,
+square, zero-padded, resized to 518), through the RGB branch's DINOv2 and SAM 3D's learned projection
+(`projection_nets.0`, `idx_emb[cropped]`). `inputs="image+mask"` adds the mask branch (`module_list.1` on the
+binary mask crop, `projection_nets.1`), combined per token by concatenation. The global and register
+tokens are dropped, the 37 x 37 grid is resampled onto the student's cells (geometry in
+`sam3d.annotate.teacher.geometry`), L2-normalised per token, object tokens only. Preset `dinov2-full` is the
+full-frame DINOv2 baseline (the targets of format-1.0 stores).
+
+On the model's device: the batch's frames (and masks) go over once, as uint8; the crop, resize and
+normalisation, the network, the resampling and the token selection run there, and only the object tokens
+come back. Frames without object tokens never reach the network.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,6 +41,15 @@ from sam3d.schemas.manifest import StudentGrid, TeacherSpec
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
+InputMode = Literal["full", "crop"]
+Inputs = Literal["image", "image+mask"]
+# Named target settings: `sam3d` = SAM 3D's own view (the default), `dinov2-full` = the full-frame DINOv2
+# baseline (what every format-1.0 store holds). A preset sets input_mode, inputs and projection.
+TARGET_PRESETS: dict[str, dict] = {
+    "sam3d": {"input_mode": "crop", "inputs": "image", "projection": True},
+    "dinov2-full": {"input_mode": "full", "inputs": "image", "projection": False},
+}
+
 
 class TeacherInputError(ValueError):
     """Frames, masks or token masks that do not fit together; the message names the frame."""
@@ -41,19 +59,38 @@ class TeacherInputError(ValueError):
 
 @dataclass(frozen=True)
 class TargetConfig:
-    """How targets are made (recorded in the manifest's TeacherSpec and the step's config)."""
+    """How targets are made (recorded in the manifest's TeacherSpec and the step's config). `preset`, when
+    given, sets `input_mode`, `inputs` and `projection` to its values (`TARGET_PRESETS`)."""
 
-    input_mode: Literal["full", "crop"] = "full"
-    projection: bool = False  # SAM 3D's learned projection + idx_emb on top of the DINOv2 tokens
+    input_mode: InputMode = "crop"
+    inputs: Inputs = "image"
+    projection: bool = True  # SAM 3D's learned projection + idx_emb on top of the DINOv2 tokens
     antialias: bool = False  # antialiased bilinear resize from 37 x 37 to 16 x 16
     crop_factor: float = 1.2  # SAM 3D's box_size_factor (crop mode)
     batch_size: int = 16  # images per teacher forward
+    preset: str | None = None
 
     def __post_init__(self) -> None:
+        if self.preset is not None:
+            if self.preset not in TARGET_PRESETS:
+                raise ValueError(
+                    f"unknown teacher preset {self.preset!r}; choose from {sorted(TARGET_PRESETS)}"
+                )
+            for k, v in TARGET_PRESETS[self.preset].items():
+                object.__setattr__(self, k, v)
         if self.input_mode not in ("full", "crop"):
             raise ValueError(f"input_mode must be 'full' or 'crop', got {self.input_mode!r}")
+        if self.inputs not in ("image", "image+mask"):
+            raise ValueError(f"inputs must be 'image' or 'image+mask', got {self.inputs!r}")
         if self.batch_size < 1:
             raise ValueError("batch_size must be >= 1")
+
+    @property
+    def needs_masks(self) -> bool:
+        return self.input_mode == "crop" or self.inputs == "image+mask"
+
+    def replace(self, **changes) -> TargetConfig:
+        return dataclasses.replace(self, **changes)
 
 
 @dataclass(frozen=True)
@@ -61,8 +98,8 @@ class TeacherTargets:
     """Targets for `B` camera frames."""
 
     tokens: list[np.ndarray]  # B arrays of k_i x D_T float32, unit rows, raster order of token_mask[i]
-    token_mask: np.ndarray  # B L bool: object cells with a target (input mask restricted to `valid`)
-    valid: np.ndarray  # B L bool: cells the teacher's window covers (computed for frames with objects only)
+    token_mask: np.ndarray  # B L bool: object cells with a target (the input token mask)
+    valid: np.ndarray  # B L bool: cells that get a target (image cells; computed for frames with objects)
     windows: list[Window | None]  # what the teacher saw per frame (None: no object token, not run)
 
 
@@ -88,8 +125,8 @@ class Teacher:
         self.model = model.to(self.device).eval()
         self.info = info
         self.weights_sha256 = weights_sha256
-        self._mean = torch.tensor(IMAGENET_MEAN, device=self.device).view(3, 1, 1)
-        self._std = torch.tensor(IMAGENET_STD, device=self.device).view(3, 1, 1)
+        self._mean = torch.tensor(IMAGENET_MEAN, device=self.device).view(1, 3, 1, 1)
+        self._std = torch.tensor(IMAGENET_STD, device=self.device).view(1, 3, 1, 1)
 
     @property
     def arch(self):
@@ -97,83 +134,151 @@ class Teacher:
 
     @property
     def dim(self) -> int:
+        """The backbone's token width."""
         return self.info.arch.embed_dim
+
+    def target_dim(self, config: TargetConfig) -> int:
+        """D_T of the stored targets: the width, twice it for image+mask (concatenated)."""
+        return self.dim * (2 if config.inputs == "image+mask" else 1)
 
     @property
     def has_projection(self) -> bool:
         return self.info.projection is not None
 
+    def parts(self) -> dict[str, bool]:
+        """Which SAM 3D parts this teacher holds (what `sam3d teacher info` prints)."""
+        m = self.info.mask
+        return {
+            "image_backbone": True,
+            "image_projection": self.info.projection is not None,
+            "idx_emb": self.info.projection is not None,
+            "mask_backbone": m is not None,
+            "mask_projection": m is not None and m.projection,
+        }
+
+    def check(self, config: TargetConfig) -> None:
+        """Refuse a config this teacher cannot serve, naming what is missing."""
+        if config.projection and self.info.projection is None:
+            raise TeacherError(
+                f"teacher {self.info.name} has no SAM 3D projection; run with projection off "
+                "(--no-teacher-projection, or --teacher-preset dinov2-full)"
+            )
+        if config.inputs == "image+mask":
+            m = self.info.mask
+            if m is None:
+                raise TeacherError(
+                    f"teacher {self.info.name} has no SAM 3D mask branch (module_list.1); use inputs "
+                    "'image', or convert SAM 3D's checkpoint with its mask branch"
+                )
+            if config.projection and not m.projection:
+                raise TeacherError(f"teacher {self.info.name} has no projection for its mask branch")
+
     def spec(self, config: TargetConfig) -> TeacherSpec:
         """The manifest's record of this teacher under `config`."""
+        self.check(config)
         return TeacherSpec(
             name=self.info.name,
             weights_sha256=self.weights_sha256,
             block=self.arch.depth,
             input_size=self.arch.img_size,
-            dim=self.dim,
+            dim=self.target_dim(config),
             patch_grid=self.arch.grid,
             input_mode=config.input_mode,
+            crop_factor=config.crop_factor if config.input_mode == "crop" else None,
+            inputs=config.inputs,
+            combine="concat" if config.inputs == "image+mask" else None,
             projection=config.projection,
+            preset=config.preset,
             resample="bilinear",
             antialias=config.antialias,
         )
 
     # -- the network -----------------------------------------------------------------------------------
 
-    def preprocess(self, frame: np.ndarray, window: Window) -> torch.Tensor:
-        """`H W 3` uint8 RGB -> `3 S S` normalised float, as SAM 3D feeds its DINOv2: the window cut out
-        (zeros outside the frame and outside `window.content`), bilinear resize with antialias (torchvision's
-        `Resize(518)` on tensors), ImageNet normalisation."""
-        if frame.ndim != 3 or frame.shape[2] != 3 or frame.dtype != np.uint8:
-            raise TeacherInputError(f"frames must be H x W x 3 uint8 RGB, got {frame.shape} {frame.dtype}")
-        h, w = frame.shape[:2]
-        x = torch.from_numpy(np.ascontiguousarray(frame)).to(self.device).permute(2, 0, 1).float() / 255.0
-        canvas = torch.zeros(3, window.side, window.side, device=self.device)
-        cx1, cy1, cx2, cy2 = window.content or window.box
-        fx1, fy1, fx2, fy2 = max(0, cx1), max(0, cy1), min(w, cx2), min(h, cy2)
-        if fx2 > fx1 and fy2 > fy1:
-            canvas[:, fy1 - window.y0 : fy2 - window.y0, fx1 - window.x0 : fx2 - window.x0] = x[
-                :, fy1:fy2, fx1:fx2
-            ]
+    def upload(
+        self, frames: Sequence[np.ndarray], masks: Sequence[np.ndarray | None] | None = None
+    ) -> torch.Tensor:
+        """The batch on the device in one transfer: `B Hmax Wmax C` uint8 (RGB, plus the mask as a 4th
+        channel of 0/1 when `masks` is given), frames of different sizes zero-padded at the bottom/right."""
+        for f in frames:
+            if f.ndim != 3 or f.shape[2] != 3 or f.dtype != np.uint8:
+                raise TeacherInputError(f"frames must be H x W x 3 uint8 RGB, got {f.shape} {f.dtype}")
+        hm = max(f.shape[0] for f in frames)
+        wm = max(f.shape[1] for f in frames)
+        c = 3 if masks is None else 4
+        host = np.zeros((len(frames), hm, wm, c), np.uint8)
+        for i, f in enumerate(frames):
+            host[i, : f.shape[0], : f.shape[1], :3] = f
+            if masks is not None and masks[i] is not None:
+                host[i, : f.shape[0], : f.shape[1], 3] = np.asarray(masks[i], bool)
+        return torch.from_numpy(host).to(self.device, non_blocking=True)
+
+    def preprocess_batch(
+        self, batch: torch.Tensor, shapes: Sequence[tuple[int, int]], windows: Sequence[Window]
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """On the device: uint8 `B H W C` -> (`B 3 S S` normalised images, `B 3 S S` normalised masks or
+        None), as SAM 3D feeds its DINOv2: the window cut out (zeros outside the frame and outside
+        `window.content`), the image resized bilinearly with antialias (torchvision's `Resize(518)` on
+        tensors), the mask with nearest (SAM 3D resizes masks with nearest), a 1-channel mask repeated to 3
+        channels, ImageNet normalisation of both."""
         size = self.arch.img_size
-        # Antialiasing only changes a downscale; upscaling with it gives plain bilinear weights, slower.
-        img = F.interpolate(
-            canvas[None],
-            size=(size, size),
-            mode="bilinear",
-            align_corners=False,
-            antialias=window.side > size,
-        )[0]
-        return (img - self._mean) / self._std
+        with_mask = batch.shape[-1] == 4
+        images, masks = [], []
+        for i, win in enumerate(windows):
+            h, w = shapes[i]
+            x = batch[i, :h, :w].permute(2, 0, 1)  # C H W uint8
+            canvas = torch.zeros(x.shape[0], win.side, win.side, dtype=torch.uint8, device=self.device)
+            cx1, cy1, cx2, cy2 = win.content or win.box
+            fx1, fy1, fx2, fy2 = max(0, cx1), max(0, cy1), min(w, cx2), min(h, cy2)
+            if fx2 > fx1 and fy2 > fy1:
+                canvas[:, fy1 - win.y0 : fy2 - win.y0, fx1 - win.x0 : fx2 - win.x0] = x[:, fy1:fy2, fx1:fx2]
+            rgb = canvas[None, :3].float() / 255.0
+            # Antialiasing only changes a downscale; upscaling with it gives plain bilinear weights, slower.
+            images.append(
+                F.interpolate(
+                    rgb, size=(size, size), mode="bilinear", align_corners=False, antialias=win.side > size
+                )
+            )
+            if with_mask:
+                m = F.interpolate(canvas[None, 3:].float(), size=(size, size), mode="nearest")
+                masks.append(m.expand(-1, 3, -1, -1))
+        img = (torch.cat(images) - self._mean) / self._std
+        msk = (torch.cat(masks) - self._mean) / self._std if with_mask else None
+        return img, msk
+
+    def preprocess(self, frame: np.ndarray, window: Window) -> torch.Tensor:
+        """One frame -> `3 S S` normalised image (`preprocess_batch` of a batch of one)."""
+        return self.preprocess_batch(self.upload([frame]), [frame.shape[:2]], [window])[0][0]
 
     @torch.inference_mode()
-    def encode(self, images: torch.Tensor, group: int | None = None) -> torch.Tensor:
+    def encode(self, images: torch.Tensor, group: int | None = None, branch: str = "image") -> torch.Tensor:
         """`B 3 S S` preprocessed images -> `B G G D` float32 patch tokens (CLS and registers dropped); with
-        `group`, through SAM 3D's projection and `idx_emb[group]`."""
+        `group`, through that branch's SAM 3D projection and `idx_emb[group]`."""
         with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.dtype == "bfloat16"):
-            tokens = self.model(images.to(self.device), group)
+            tokens = self.model(images.to(self.device), group, branch)
         g = self.arch.grid
         return tokens.float().reshape(images.shape[0], g, g, self.dim)
 
     def group(self, config: TargetConfig) -> int | None:
         if not config.projection:
             return None
-        if self.info.projection is None:
-            raise TeacherError(f"teacher {self.info.name} has no SAM 3D projection; run with projection off")
+        self.check(config)
         p = self.info.projection
         return p.group_crop if config.input_mode == "crop" else p.group_full
 
     # -- targets ---------------------------------------------------------------------------------------
 
     def window(self, frame_shape: tuple[int, int], config: TargetConfig, mask: np.ndarray | None) -> Window:
+        if config.needs_masks:
+            if mask is None:
+                what = "crop mode" if config.input_mode == "crop" else "inputs image+mask"
+                raise TeacherInputError(
+                    f"{what} needs the object's pixel mask for every frame with object tokens"
+                )
+            if mask.shape != tuple(frame_shape):
+                raise TeacherInputError(f"mask is {mask.shape}, frame is {tuple(frame_shape)}")
         if config.input_mode == "full":
             return full_window(*frame_shape)
-        if mask is None:
-            raise TeacherInputError(
-                "crop mode needs the object's pixel mask for every frame with object tokens"
-            )
-        if mask.shape != tuple(frame_shape):
-            raise TeacherInputError(f"mask is {mask.shape}, frame is {tuple(frame_shape)}")
         return crop_window(mask, config.crop_factor)
 
     def student_tokens(
@@ -184,8 +289,10 @@ class Teacher:
         masks: Sequence[np.ndarray | None] | None = None,
         names: Sequence[str] | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor, list[Window]]:
-        """Dense targets for every frame: (`B L D` float32 unit tokens, `B L` bool valid, windows). Cells
-        outside `valid` hold whatever the clamped resampling gives; they carry no target."""
+        """Dense targets for every frame, on the device: (`B L D_T` float32 unit tokens, `B L` bool valid,
+        windows). Cells outside `valid` (letterbox padding) hold whatever the clamped resampling gives; they
+        carry no target."""
+        self.check(config)
         windows, plans = [], []
         for i, frame in enumerate(frames):
             try:
@@ -195,16 +302,23 @@ class Teacher:
             windows.append(win)
             plans.append(resampling(frame.shape[:2], win, self.arch.grid, grid, config.antialias))
         group = self.group(config)
+        use_mask = config.inputs == "image+mask"
         out, valid = [], []
         for s in range(0, len(frames), config.batch_size):
-            idx = range(s, min(s + config.batch_size, len(frames)))
-            images = torch.stack([self.preprocess(frames[i], windows[i]) for i in idx])
-            tokens = self.encode(images, group)  # n G G D
-            out.append(resample_to_student([plans[i] for i in idx], tokens))
+            idx = list(range(s, min(s + config.batch_size, len(frames))))
+            batch = self.upload([frames[i] for i in idx], [masks[i] for i in idx] if use_mask else None)
+            images, mask_images = self.preprocess_batch(
+                batch, [frames[i].shape[:2] for i in idx], [windows[i] for i in idx]
+            )
+            chunk = [plans[i] for i in idx]
+            dense = resample_to_student(chunk, self.encode(images, group))  # n L D, unit rows
+            if use_mask:
+                dense_m = resample_to_student(chunk, self.encode(mask_images, group, "mask"))
+                dense = torch.cat([dense, dense_m], dim=-1) / math.sqrt(2.0)
+            out.append(dense)
             valid.extend(plans[i].valid for i in idx)
-        dense = (
-            torch.cat(out) if out else torch.zeros(0, grid.tokens_per_camera, self.dim, device=self.device)
-        )
+        d = self.target_dim(config)
+        dense = torch.cat(out) if out else torch.zeros(0, grid.tokens_per_camera, d, device=self.device)
         return (
             dense,
             torch.from_numpy(np.stack(valid) if valid else np.zeros((0, grid.tokens_per_camera), bool)),
@@ -224,9 +338,10 @@ class Teacher:
 
         frames: B arrays `H W 3` uint8 RGB, in the dataset's stored orientation.
         token_masks: `B L` bool on the student grid (`sam3d.schemas.grid.token_mask`), raster order.
-        masks: B pixel masks `H W` bool (crop mode; None entries allowed where the token mask is empty).
-        In full mode the output token mask equals the input; in crop mode object cells whose centre falls
-        outside the crop window are dropped from it. `names` label the frames in error messages."""
+        masks: B pixel masks `H W` bool (crop mode or image+mask; None entries allowed where the token mask
+        is empty). The output token mask equals the input: every object cell gets a target (in crop mode a
+        cell whose centre lies outside the crop takes the crop's nearest tokens, as `interpolate` clamps).
+        `names` label the frames in error messages."""
         b, n_tok = len(frames), grid.tokens_per_camera
         token_masks = np.asarray(token_masks, dtype=bool)
         if token_masks.shape != (b, n_tok):
@@ -235,11 +350,13 @@ class Teacher:
             raise TeacherInputError(f"{len(names)} names for {b} frames")
         if masks is not None and len(masks) != b:
             raise TeacherInputError(f"{len(masks)} masks for {b} frames")
+        self.check(config)
         need = [i for i in range(b) if token_masks[i].any()]
         out_mask = np.zeros((b, n_tok), bool)
         out_valid = np.zeros((b, n_tok), bool)
         all_windows: list[Window | None] = [None] * b
-        tokens = [np.zeros((0, self.dim), np.float32) for _ in range(b)]
+        d = self.target_dim(config)
+        tokens = [np.zeros((0, d), np.float32) for _ in range(b)]
         # One batch at a time, so only `batch_size` dense grids are ever held.
         for s in range(0, len(need), config.batch_size):
             chunk = need[s : s + config.batch_size]
@@ -251,17 +368,22 @@ class Teacher:
                 None if masks is None else [masks[i] for i in chunk],
                 label,
             )
-            dense_np, valid_np = dense.cpu().numpy(), valid.numpy()
+            valid_np = valid.numpy()
             for j, i in enumerate(chunk):
                 outside = token_masks[i] & ~valid_np[j]
-                if outside.any() and config.input_mode == "full":
+                if outside.any():
                     raise TeacherInputError(
                         f"{label[j]}: the token mask marks {int(outside.sum())} cells that show no image (letterbox "
                         "padding); token masks must come from sam3d.schemas.grid.token_mask on this frame's size"
                     )
-                m = token_masks[i] & valid_np[j]
-                out_mask[i], out_valid[i], all_windows[i] = m, valid_np[j], windows[j]
-                tokens[i] = np.ascontiguousarray(dense_np[j][m])
+            # Token selection on the device: only the object tokens come back to the host.
+            sel = torch.from_numpy(token_masks[chunk]).to(dense.device)
+            picked = dense[sel].cpu().numpy()
+            counts = token_masks[chunk].sum(1)
+            offsets = np.concatenate([[0], np.cumsum(counts)])
+            for j, i in enumerate(chunk):
+                out_mask[i], out_valid[i], all_windows[i] = token_masks[i], valid_np[j], windows[j]
+                tokens[i] = np.ascontiguousarray(picked[offsets[j] : offsets[j + 1]])
         return TeacherTargets(tokens=tokens, token_mask=out_mask, valid=out_valid, windows=all_windows)
 
 

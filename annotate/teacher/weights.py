@@ -21,6 +21,7 @@ import torch
 from sam3d.annotate.teacher.arch import (
     PRESETS,
     TIMM_NAMES,
+    MaskBranchArch,
     ProjectionArch,
     TeacherModel,
     ViTArch,
@@ -30,6 +31,8 @@ from sam3d.annotate.teacher.checkpoint import (
     PROJECTION_KEYS,
     SAM3D_BACKBONE,
     SAM3D_IDX_EMB,
+    SAM3D_MASK_BACKBONE,
+    SAM3D_MASK_PROJECTION,
     SAM3D_PROJECTION,
     TeacherError,
     check_keys,
@@ -49,12 +52,14 @@ FORMAT_VERSION = 1
 
 @dataclass(frozen=True)
 class TeacherInfo:
-    """What `teacher.json` records."""
+    """What `teacher.json` records. `mask`: SAM 3D's mask branch (module_list.1, its projection), when kept;
+    `mask.shared_backbone` says its backbone was bit-identical to the RGB one and is stored once."""
 
     name: str
     arch: ViTArch
     projection: ProjectionArch | None
     source: dict[str, Any]
+    mask: MaskBranchArch | None = None
 
     def to_json(self) -> str:
         return (
@@ -66,6 +71,7 @@ class TeacherInfo:
                     "timm_model": TIMM_NAMES.get(self.arch),
                     "arch": self.arch.to_dict(),
                     "projection": self.projection.to_dict() if self.projection else None,
+                    "mask_branch": self.mask.to_dict() if self.mask else None,
                     "source": self.source,
                 },
                 indent=2,
@@ -79,12 +85,13 @@ class TeacherInfo:
             raw = json.loads(text)
             if raw.get("format") != FORMAT or raw.get("format_version") != FORMAT_VERSION:
                 raise ValueError(f"not a {FORMAT} v{FORMAT_VERSION} config")
-            proj = raw.get("projection")
+            proj, mask = raw.get("projection"), raw.get("mask_branch")
             return cls(
                 name=raw["name"],
                 arch=ViTArch(**raw["arch"]),
                 projection=ProjectionArch(**proj) if proj else None,
                 source=raw.get("source", {}),
+                mask=MaskBranchArch(**mask) if mask else None,
             )
         except (ValueError, KeyError, TypeError) as e:
             raise TeacherError(f"{where}: bad teacher config: {e}") from e
@@ -101,6 +108,7 @@ def convert_checkpoint(
     source: str = "sam3d",
     trust_pickle: bool = False,
     projection: bool = True,
+    mask_branch: bool = True,
     preset: str | None = None,
     num_heads: int | None = None,
     name: str | None = None,
@@ -110,7 +118,11 @@ def convert_checkpoint(
     (`source="dinov2"`, hub or timm layout) into a teacher folder `out`; returns `out`.
 
     The architecture is read off the tensor shapes, except the head count, which weights do not carry:
-    `preset` (whose shapes must then match) or `num_heads`, else DINOv2's 64-wide heads (16 for ViT-L)."""
+    `preset` (whose shapes must then match) or `num_heads`, else DINOv2's 64-wide heads (16 for ViT-L).
+
+    From SAM 3D every tensor the target modes use is kept: the RGB branch (module_list.0), with `projection`
+    `projection_nets.0` and `idx_emb`, and with `mask_branch` the mask branch (module_list.1; stored once,
+    `mask_branch.shared_backbone`, when bit-identical to the RGB backbone) and `projection_nets.1`."""
     checkpoint, out = Path(checkpoint), Path(out)
     if preset is not None:
         if preset not in PRESETS:
@@ -132,16 +144,37 @@ def convert_checkpoint(
             w1 = need_tensor(sd, SAM3D_PROJECTION + "1.w1.weight", "", where)
             idx = need_tensor(sd, SAM3D_IDX_EMB, "", where)
             proj_arch = ProjectionArch(hidden_dim=w1.shape[0], idx_groups=idx.shape[0])
-        model = TeacherModel(arch, proj_arch)
+        mask_arch, mask_hub = None, None
+        if mask_branch:
+            mask_hub = {
+                k[len(SAM3D_MASK_BACKBONE) :]: v for k, v in sd.items() if k.startswith(SAM3D_MASK_BACKBONE)
+            }
+            if not mask_hub:
+                raise TeacherError(
+                    f"{where}: no tensors under {SAM3D_MASK_BACKBONE} (SAM 3D's mask branch); pass "
+                    "--no-mask-branch to convert the RGB branch alone"
+                )
+            shared = set(mask_hub) == set(hub) and all(
+                mask_hub[k].shape == hub[k].shape and torch.equal(mask_hub[k], hub[k]) for k in hub
+            )
+            mask_arch = MaskBranchArch(shared_backbone=shared, projection=proj_arch is not None)
+        model = TeacherModel(arch, proj_arch, mask_arch)
         timm_sd = hub_to_timm(hub, model.backbone, prefix=SAM3D_BACKBONE, where=where)
         state = {"backbone." + k: v for k, v in timm_sd.items()}
+        if mask_arch is not None and not mask_arch.shared_backbone:
+            mask_sd = hub_to_timm(mask_hub, model.mask_backbone, prefix=SAM3D_MASK_BACKBONE, where=where)
+            state.update({"mask_backbone." + k: v for k, v in mask_sd.items()})
         if proj_arch is not None:
-            proj = {k[len(SAM3D_PROJECTION) :]: v for k, v in sd.items() if k.startswith(SAM3D_PROJECTION)}
-            expected = {
-                k: tuple(model.projection.state_dict()[ours].shape) for k, ours in PROJECTION_KEYS.items()
-            }
-            check_keys(proj, expected, SAM3D_PROJECTION, where)
-            state.update({"projection." + PROJECTION_KEYS[k]: v for k, v in proj.items()})
+            for ours, theirs, module in (
+                ("projection.", SAM3D_PROJECTION, model.projection),
+                ("mask_projection.", SAM3D_MASK_PROJECTION, model.mask_projection),
+            ):
+                if module is None:
+                    continue
+                proj = {k[len(theirs) :]: v for k, v in sd.items() if k.startswith(theirs)}
+                expected = {k: tuple(module.state_dict()[o].shape) for k, o in PROJECTION_KEYS.items()}
+                check_keys(proj, expected, theirs, where)
+                state.update({ours + PROJECTION_KEYS[k]: v for k, v in proj.items()})
             state["idx_emb"] = sd[SAM3D_IDX_EMB]
         default_name = "sam3d-dinov2"
     elif source == "dinov2":
@@ -167,6 +200,7 @@ def convert_checkpoint(
         name=name or f"{default_name}-{_arch_tag(arch)}",
         arch=arch,
         projection=proj_arch,
+        mask=model.mask_arch,
         source={
             "kind": source,
             "file": checkpoint.name,
@@ -203,16 +237,24 @@ def save_teacher(state: Mapping[str, torch.Tensor], info: TeacherInfo, out: str 
 
 
 def write_random_teacher(
-    out: str | Path, preset: str = "tiny", *, seed: int = 0, projection: bool = True, name: str | None = None
+    out: str | Path,
+    preset: str = "tiny",
+    *,
+    seed: int = 0,
+    projection: bool = True,
+    mask_branch: bool = True,
+    name: str | None = None,
 ) -> Path:
     """A teacher folder with random weights (the real architecture; tests, the demo, timing runs). Layer
-    scales and embeddings are drawn at unit scale so every block changes the output."""
+    scales and embeddings are drawn at unit scale so every block changes the output. The mask branch (its
+    own backbone and projection) is drawn after the image branch, whose weights do not depend on it."""
     if preset not in PRESETS:
         raise TeacherError(f"unknown teacher preset {preset!r}; choose from {sorted(PRESETS)}")
     arch = PRESETS[preset]
     proj = ProjectionArch(hidden_dim=llama_hidden_dim(arch.embed_dim)) if projection else None
     gen = torch.Generator().manual_seed(seed)
-    model = TeacherModel(arch, proj)
+    mask = MaskBranchArch(shared_backbone=False, projection=proj is not None) if mask_branch else None
+    model = TeacherModel(arch, proj, mask)
     norms = {
         n + "." + k
         for n, m in model.named_modules()
@@ -236,6 +278,7 @@ def write_random_teacher(
         name=name or f"random-{preset}",
         arch=arch,
         projection=proj,
+        mask=mask,
         source={"kind": "random", "preset": preset, "seed": seed},
     )
     return save_teacher(model.state_dict(), info, out)
@@ -273,7 +316,7 @@ def load_teacher_model(path: str | Path) -> tuple[TeacherModel, TeacherInfo, str
             projection=None,
             source={"kind": "dinov2", "file": path.name},
         )
-    model = TeacherModel(info.arch, info.projection)
+    model = TeacherModel(info.arch, info.projection, info.mask)
     expected = {k: tuple(v.shape) for k, v in model.state_dict().items()}
     if not path.is_dir():  # a bare timm file holds the backbone alone, unprefixed
         expected = {k.removeprefix("backbone."): v for k, v in expected.items()}

@@ -75,7 +75,7 @@ CAMERAS = [(96, 96), (256, 256), (96, 128), (360, 640)]
 @pytest.mark.parametrize("tau", [0.0, 0.25, 0.5, 0.9])
 def test_token_mask_matches_integrated_reference(shape, tau):
     rng = np.random.default_rng(hash((shape, tau)) % 2**32)
-    rule = TokenMaskRule(tau=tau)
+    rule = TokenMaskRule(tau=tau, fallback="none")  # the tau rule alone; the small-object fallback: test_grid
     for kind in ("blob", "noise"):
         mask = blob_mask(*shape, rng) if kind == "blob" else rng.random(shape) < 0.3
         ref = reference_coverage(mask)
@@ -160,7 +160,10 @@ def test_rule_properties(h, w, seed, tau):
     assert math.isclose(cov.sum() * 196, canvas_area, rel_tol=1e-9, abs_tol=1e-6)
     content = cell_coverage(np.ones((h, w), bool), GRID)
     assert (cov <= content + 1e-9).all() and (cov >= 0).all()
-    cells = token_cells(mask, GRID, TokenMaskRule(tau=tau))
-    assert (token_cells(mask, GRID, TokenMaskRule(tau=min(1.0, tau + 0.2))) <= cells).all()
-    assert (token_cells(mask | (rng.random((h, w)) < 0.2), GRID, TokenMaskRule(tau=tau)) >= cells).all()
+    # Monotone in tau and in the mask: the tau rule alone (the small-object fallback is not monotone in tau).
+    rule = TokenMaskRule(tau=tau, fallback="none")
+    cells = token_cells(mask, GRID, rule)
+    higher = TokenMaskRule(tau=min(1.0, tau + 0.2), fallback="none")
+    assert (token_cells(mask, GRID, higher) <= cells).all()
+    assert (token_cells(mask | (rng.random((h, w)) < 0.2), GRID, rule) >= cells).all()
     assert not cells[content == 0].any()

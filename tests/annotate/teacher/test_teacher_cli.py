@@ -45,6 +45,16 @@ def test_init_info_and_refusals(tmp_path):
     assert len(d["weights_sha256"]) == 64 and d["parameters"] > 100_000
     text = runner.invoke(app, ["teacher", "info", str(tmp_path / "t")])
     assert "ViT/14 width 64 depth 2 heads 2 registers 4 at 518 px: 37^2 tokens" in text.output
+    assert "module_list.1 (mask DINOv2) yes, projection_nets.1 yes" in text.output
+    assert "usable: --teacher-inputs image|image+mask, --teacher-projection on|off" in text.output
+    assert d["parts"] == dict.fromkeys(
+        ("image_backbone", "image_projection", "idx_emb", "mask_backbone", "mask_projection"), True
+    )
+    runner.invoke(
+        app, ["teacher", "init", "--out", str(tmp_path / "b"), "--no-projection", "--no-mask-branch"]
+    )
+    bare = runner.invoke(app, ["teacher", "info", str(tmp_path / "b")])
+    assert "usable: --teacher-inputs image, --teacher-projection off only" in bare.output, bare.output
     bad = runner.invoke(app, ["teacher", "info", str(tmp_path / "missing")])
     assert bad.exit_code == 2 and "neither a teacher folder" in bad.output
 
@@ -54,15 +64,15 @@ def _sam3d_ckpt(tmp_path, teacher_dir, drop=None):
     from sam3d.annotate.teacher.checkpoint import SAM3D_PREFIX as P
 
     sd = load_file(str(teacher_dir / "teacher.safetensors"))
-    b = P + "module_list.0.backbone."
-    ck = {
-        b + k[len("backbone.") :]: v
-        for k, v in sd.items()
-        if k.startswith("backbone.") and k != "backbone.reg_token"
-    }
-    ck[b + "register_tokens"] = sd["backbone.reg_token"]
-    ck[b + "pos_embed"] = torch.cat([torch.zeros(1, 1, 64), sd["backbone.pos_embed"]], 1)
-    ck[b + "mask_token"] = torch.zeros(1, 64)
+    ck = {}
+    for ours, module in (("backbone.", "module_list.0"), ("mask_backbone.", "module_list.1")):
+        b = P + module + ".backbone."
+        ck.update(
+            {b + k[len(ours) :]: v for k, v in sd.items() if k.startswith(ours) and k != ours + "reg_token"}
+        )
+        ck[b + "register_tokens"] = sd[ours + "reg_token"]
+        ck[b + "pos_embed"] = torch.cat([torch.zeros(1, 1, 64), sd[ours + "pos_embed"]], 1)
+        ck[b + "mask_token"] = torch.zeros(1, 64)
     names = {
         "norm.weight": "0.weight",
         "norm.bias": "0.bias",
@@ -72,6 +82,7 @@ def _sam3d_ckpt(tmp_path, teacher_dir, drop=None):
     }
     for ours, theirs in names.items():
         ck[P + "projection_nets.0." + theirs] = sd["projection." + ours]
+        ck[P + "projection_nets.1." + theirs] = sd["mask_projection." + ours]
     ck[P + "idx_emb"] = sd["idx_emb"]
     if drop:
         del ck[P + drop]
@@ -89,7 +100,7 @@ def test_convert_needs_trust_for_a_pickle_and_names_missing_tensors(tmp_path, ti
         ["teacher", "convert", str(ckpt), "--out", str(tmp_path / "t"), "--trust-pickle", "--preset", "tiny"],
     )
     assert ok.exit_code == 0, ok.output
-    assert "projection kept" in ok.output
+    assert "projection kept" in ok.output and "mask branch kept (backbone own)" in ok.output
     a, b = (
         load_file(str(tmp_path / "t/teacher.safetensors")),
         load_file(str(tiny_teacher_dir / "teacher.safetensors")),

@@ -139,19 +139,16 @@ def test_crop_mode_tokens_warp_back_to_frame_coordinates(rect):
     plan = resampling((h, w), win, G, GRID)
     sy, sx = _student_centres(h, w)
     valid = plan.valid.reshape(16, 16)
-    inside = ((sy >= win.y0) & (sy < win.y0 + win.side))[:, None] & (
-        (sx >= win.x0) & (sx < win.x0 + win.side)
-    )[None]
-    np.testing.assert_array_equal(valid, inside & valid_cells((h, w), GRID))
+    # Every image cell gets a target: outside the crop, the crop's nearest tokens (clamped positions).
+    np.testing.assert_array_equal(valid, valid_cells((h, w), GRID))
     assert valid.sum() >= 4
     ky, kx = ty[(ty >= 0) & (ty < h)], tx[(tx >= 0) & (tx < w)]
     got_y, got_x = plan.rows.astype(np.float64) @ ty, plan.cols.astype(np.float64) @ tx
     r, c = np.nonzero(valid)
     np.testing.assert_allclose(got_y[r], np.clip(sy[r], ky.min(), ky.max()), atol=1e-3)
     np.testing.assert_allclose(got_x[c], np.clip(sx[c], kx.min(), kx.max()), atol=1e-3)
-    # Every object cell of a mask well inside the frame is covered by its 1.2x box.
-    if rect == (30, 50, 60, 90):
-        from sam3d.schemas.grid import token_mask
-        from sam3d.schemas.manifest import TokenMaskRule
+    # Every object cell has a target, wherever the 1.2x box ends.
+    from sam3d.schemas.grid import token_mask
+    from sam3d.schemas.manifest import TokenMaskRule
 
-        assert not (token_mask(mask, GRID, TokenMaskRule()) & ~plan.valid).any()
+    assert not (token_mask(mask, GRID, TokenMaskRule()) & ~plan.valid).any()

@@ -49,7 +49,7 @@ def episode_and_truth(lerobot_dataset_root, synthetic_episodes):
 def test_step_streams_an_episode_into_a_store_that_verifies(tmp_path, tiny_teacher, episode_and_truth, mode):
     ep, cams, masks, tms = episode_and_truth
     rec = Recording(ep)
-    step = TeacherStep(tiny_teacher, TargetConfig(input_mode=mode, batch_size=3), GRID)
+    step = TeacherStep(tiny_teacher, TargetConfig(input_mode=mode, batch_size=3, projection=False), GRID)
     out = step.targets(rec, tms, masks if mode == "crop" else None, cams)
     # One ascending decode per camera, only of frames with object tokens.
     assert sorted(c for c, _ in rec.calls) == sorted(cams)
@@ -125,7 +125,7 @@ def test_step_streams_an_episode_into_a_store_that_verifies(tmp_path, tiny_teach
 
 def test_step_names_the_episode_frame_and_camera_of_bad_input(tiny_teacher, episode_and_truth):
     ep, cams, masks, tms = episode_and_truth
-    step = TeacherStep(tiny_teacher, TargetConfig(input_mode="crop"), GRID)
+    step = TeacherStep(tiny_teacher, TargetConfig(input_mode="crop", projection=False), GRID)
     bad = {c: list(m) for c, m in masks.items()}
     bad[cams[1]][6] = None
     with pytest.raises(
@@ -146,7 +146,7 @@ def test_step_over_the_pipeline_work_item(tiny_teacher, episode_and_truth, mode)
     from sam3d.annotate.pipeline.step import EpisodeWork
 
     ep, cams, masks, tms = episode_and_truth
-    step = TeacherStep(tiny_teacher, TargetConfig(input_mode=mode, batch_size=4), GRID)
+    step = TeacherStep(tiny_teacher, TargetConfig(input_mode=mode, batch_size=4, projection=False), GRID)
     rows = []
     for t in range(ep.length):
         for c in cams:

@@ -104,7 +104,7 @@ def _store(root, ep, cams, targets, dtype):
 def scene_targets(request, tiny_teacher, scene, batch_of):
     cams = list(scene.frames)
     frames, masks, tms, _ = batch_of(scene, cams)
-    cfg = TargetConfig(input_mode=request.param, batch_size=8)
+    cfg = TargetConfig(input_mode=request.param, batch_size=8, projection=False)
     out = tiny_teacher.targets(frames, tms, GRID, cfg, masks)
     # The reference path, one frame at a time.
     ref = np.zeros((len(frames), 256, tiny_teacher.dim), np.float32)
@@ -153,19 +153,31 @@ def test_antialias_option_follows_interpolate(tiny_teacher, side):
     tm = np.zeros((1, 256), bool)
     tm[0, 40:120] = True
     for aa in (False, True):
-        out = tiny_teacher.targets([frame], tm, GRID, TargetConfig(antialias=aa))
+        out = tiny_teacher.targets(
+            [frame], tm, GRID, TargetConfig(antialias=aa, input_mode="full", projection=False)
+        )
         ref = reference_targets(tiny_teacher, frame, full_window(side, side), antialias=aa)[tm[0]]
         torch.testing.assert_close(torch.from_numpy(out.tokens[0]), ref, atol=1e-5, rtol=0)
-    plain = tiny_teacher.targets([frame], tm, GRID, TargetConfig()).tokens[0]
-    smooth = tiny_teacher.targets([frame], tm, GRID, TargetConfig(antialias=True)).tokens[0]
+    plain = tiny_teacher.targets([frame], tm, GRID, TargetConfig(input_mode="full", projection=False)).tokens[
+        0
+    ]
+    smooth = tiny_teacher.targets(
+        [frame], tm, GRID, TargetConfig(antialias=True, input_mode="full", projection=False)
+    ).tokens[0]
     assert np.abs(plain - smooth).max() > 1e-3  # the option changes something
 
 
 def test_targets_are_unit_deterministic_and_batch_independent(tiny_teacher, scene, batch_of):
     frames, masks, tms, _ = batch_of(scene, frames=range(2))
-    a = tiny_teacher.targets(frames, tms, GRID, TargetConfig(batch_size=4))
-    b = tiny_teacher.targets(frames, tms, GRID, TargetConfig(batch_size=4))
-    c = tiny_teacher.targets(frames, tms, GRID, TargetConfig(batch_size=1))
+    a = tiny_teacher.targets(
+        frames, tms, GRID, TargetConfig(batch_size=4, input_mode="full", projection=False)
+    )
+    b = tiny_teacher.targets(
+        frames, tms, GRID, TargetConfig(batch_size=4, input_mode="full", projection=False)
+    )
+    c = tiny_teacher.targets(
+        frames, tms, GRID, TargetConfig(batch_size=1, input_mode="full", projection=False)
+    )
     for x, y, z, tm in zip(a.tokens, b.tokens, c.tokens, tms, strict=True):
         assert x.shape == (tm.sum(), tiny_teacher.dim) and x.dtype == np.float32
         np.testing.assert_array_equal(x, y)  # bit for bit, same input and batching
@@ -175,10 +187,17 @@ def test_targets_are_unit_deterministic_and_batch_independent(tiny_teacher, scen
 
 def test_mixed_camera_batches_equal_per_camera_runs(tiny_teacher, scene, batch_of):
     frames, _, tms, cams = batch_of(scene, frames=range(2))
-    mixed = tiny_teacher.targets(frames, tms, GRID, TargetConfig(batch_size=16))
+    mixed = tiny_teacher.targets(
+        frames, tms, GRID, TargetConfig(batch_size=16, input_mode="full", projection=False)
+    )
     for cam in set(cams):
         idx = [i for i, c in enumerate(cams) if c == cam]
-        alone = tiny_teacher.targets([frames[i] for i in idx], tms[idx], GRID, TargetConfig(batch_size=16))
+        alone = tiny_teacher.targets(
+            [frames[i] for i in idx],
+            tms[idx],
+            GRID,
+            TargetConfig(batch_size=16, input_mode="full", projection=False),
+        )
         for j, i in enumerate(idx):
             np.testing.assert_allclose(mixed.tokens[i], alone.tokens[j], atol=2e-5)
 
@@ -192,7 +211,9 @@ def test_frames_without_object_tokens_never_reach_the_network(tiny_teacher, scen
         lambda m, i, o: seen.append(i[0].shape[0])
     )
     try:
-        out = tiny_teacher.targets(frames, tms, GRID, TargetConfig(batch_size=2))
+        out = tiny_teacher.targets(
+            frames, tms, GRID, TargetConfig(batch_size=2, input_mode="full", projection=False)
+        )
     finally:
         hook.remove()
     assert sum(seen) == int(tms.any(1).sum()) and max(seen) <= 2
@@ -201,8 +222,8 @@ def test_frames_without_object_tokens_never_reach_the_network(tiny_teacher, scen
 
 def test_crop_mode_reports_what_the_window_covers(tiny_teacher, scene, batch_of):
     frames, masks, tms, _ = batch_of(scene, frames=[0])
-    full = tiny_teacher.targets(frames, tms, GRID, TargetConfig())
-    crop = tiny_teacher.targets(frames, tms, GRID, TargetConfig(input_mode="crop"), masks)
+    full = tiny_teacher.targets(frames, tms, GRID, TargetConfig(input_mode="full", projection=False))
+    crop = tiny_teacher.targets(frames, tms, GRID, TargetConfig(input_mode="crop", projection=False), masks)
     assert not (crop.token_mask & ~tms).any()  # never adds a cell
     np.testing.assert_array_equal(crop.token_mask, tms & crop.valid)
     for i, w in enumerate(crop.windows):
@@ -213,19 +234,19 @@ def test_crop_mode_reports_what_the_window_covers(tiny_teacher, scene, batch_of)
     b = crop.tokens[i][both[i][crop.token_mask[i]]]
     assert np.abs(a - b).max() > 1e-2  # a crop is another view of the object
     with pytest.raises(TeacherInputError, match="pixel mask"):
-        tiny_teacher.targets(frames, tms, GRID, TargetConfig(input_mode="crop"))
+        tiny_teacher.targets(frames, tms, GRID, TargetConfig(input_mode="crop", projection=False))
 
 
 def test_projection_switch(tmp_path, tiny_teacher, scene, batch_of):
     frames, _, tms, _ = batch_of(scene, frames=[0])
-    off = tiny_teacher.targets(frames, tms, GRID, TargetConfig(projection=False))
-    on = tiny_teacher.targets(frames, tms, GRID, TargetConfig(projection=True))
+    off = tiny_teacher.targets(frames, tms, GRID, TargetConfig(projection=False, input_mode="full"))
+    on = tiny_teacher.targets(frames, tms, GRID, TargetConfig(projection=True, input_mode="full"))
     assert all(np.abs(a - b).max() > 1e-2 for a, b in zip(off.tokens, on.tokens, strict=True) if len(a))
-    assert tiny_teacher.spec(TargetConfig(projection=True)).projection
+    assert tiny_teacher.spec(TargetConfig(projection=True, input_mode="full")).projection
     bare = load_teacher(write_random_teacher(tmp_path / "noproj", projection=False))
-    assert bare.spec(TargetConfig()).name == "random-tiny"
+    assert bare.spec(TargetConfig(input_mode="full", projection=False)).name == "random-tiny"
     with pytest.raises(TeacherError, match="no SAM 3D projection"):
-        bare.targets(frames, tms, GRID, TargetConfig(projection=True))
+        bare.targets(frames, tms, GRID, TargetConfig(projection=True, input_mode="full"))
 
 
 def test_bad_inputs_are_named(tiny_teacher, scene, batch_of):
@@ -233,17 +254,22 @@ def test_bad_inputs_are_named(tiny_teacher, scene, batch_of):
     padded = tms.copy()
     padded[1, 0] = True  # row 0 of a 96x128 frame is letterbox padding
     with pytest.raises(TeacherInputError, match="frame 1: the token mask marks 1 cells that show no image"):
-        tiny_teacher.targets(frames, padded, GRID, TargetConfig())
+        tiny_teacher.targets(frames, padded, GRID, TargetConfig(input_mode="full", projection=False))
     with pytest.raises(TeacherInputError, match="token_masks has shape"):
-        tiny_teacher.targets(frames, tms[:1], GRID, TargetConfig())
+        tiny_teacher.targets(frames, tms[:1], GRID, TargetConfig(input_mode="full", projection=False))
     with pytest.raises(TeacherInputError, match="uint8"):
-        tiny_teacher.targets([f.astype(np.float32) for f in frames], tms, GRID, TargetConfig())
+        tiny_teacher.targets(
+            [f.astype(np.float32) for f in frames],
+            tms,
+            GRID,
+            TargetConfig(input_mode="full", projection=False),
+        )
 
 
 def test_spec_describes_the_teacher(tiny_teacher, tiny_teacher_dir):
     from sam3d.schemas.fileio import sha256_file
 
-    spec = tiny_teacher.spec(TargetConfig(input_mode="crop", antialias=True))
+    spec = tiny_teacher.spec(TargetConfig(input_mode="crop", antialias=True, projection=False))
     assert (spec.dim, spec.patch_grid, spec.block, spec.input_size) == (64, 37, 2, 518)
     assert spec.weights_sha256 == sha256_file(tiny_teacher_dir / "teacher.safetensors")
     assert (spec.input_mode, spec.antialias, spec.projection) == ("crop", True, False)
@@ -279,9 +305,11 @@ def test_bf16_autocast_on_gpu_matches_fp32(tiny_teacher_dir, scene, batch_of):
     frames, _, tms, _ = batch_of(scene, frames=range(2))
     gpu = load_teacher(tiny_teacher_dir, device="cuda")
     assert gpu.dtype == "bfloat16"
-    a = gpu.targets(frames, tms, GRID, TargetConfig())
-    b = gpu.targets(frames, tms, GRID, TargetConfig())
-    ref = load_teacher(tiny_teacher_dir).targets(frames, tms, GRID, TargetConfig())
+    a = gpu.targets(frames, tms, GRID, TargetConfig(input_mode="full", projection=False))
+    b = gpu.targets(frames, tms, GRID, TargetConfig(input_mode="full", projection=False))
+    ref = load_teacher(tiny_teacher_dir).targets(
+        frames, tms, GRID, TargetConfig(input_mode="full", projection=False)
+    )
     for x, y, r in zip(a.tokens, b.tokens, ref.tokens, strict=True):
         np.testing.assert_array_equal(x, y)
         if len(x):
