@@ -2,8 +2,10 @@
 
 Exit codes: 0 done (the store verifies complete; with --shard, this shard's episodes are done and the
 store is consistent); 2 bad input (options, dataset, mapping, models, an output folder that cannot take
-the run), with nothing half-written; 1 an episode failed during annotation (the store stays resumable:
-fix the cause and rerun the same command) or the store does not verify.
+the run, an instruction the rules cannot turn into subtasks), with nothing half-written: no --out folder
+left behind (or the one found, as it was found), or a store that verifies incomplete; 1 an episode
+failed during annotation (the store stays resumable: fix the cause and rerun the same command) or the
+store does not verify.
 """
 
 from __future__ import annotations
@@ -51,11 +53,15 @@ OPTIONS = {
     ),
     "device": DEVICE_HELP,
     "dtype": "Model dtype: auto (bf16 on GPU, fp32 on CPU), float32, bfloat16.",
+    "instruction": LLM_HELP["instruction"],
+    "task_map": LLM_HELP["task_map"],
     "llm": LLM_HELP["backend"],
+    "llm_vision": LLM_HELP["vision"],
     "llm_model": LLM_HELP["model"],
     "llm_url": LLM_HELP["url"],
     "llm_model_path": LLM_HELP["model_path"],
     "llm_fallback": LLM_HELP["fallback"],
+    "max_subtasks": "More subtasks than this for one instruction is an error (rules) or an invalid answer (LLM).",
     "detector": "Grounding DINO hub id or local folder (default: the preset's).",
     "segmenter": "SAM2.1 hub id or local folder (default: the preset's).",
     "box_threshold": "Grounding DINO box score threshold.",
@@ -66,8 +72,16 @@ OPTIONS = {
     "dilation": "Token-mask rule: cells of dilation (never into letterbox padding).",
     "teacher": "Teacher folder (`sam3d teacher convert`) or a timm DINOv2-reg .safetensors file "
     "(default: the preset's; required with --preset default).",
-    "teacher_mode": "full: the whole frame (tokens align with the student grid); crop: SAM 3D's 1.2x mask-box crop.",
-    "teacher_projection": "Apply SAM 3D's learned projection to the tokens.",
+    "token_fallback": "Token-mask rule: a non-empty mask that covers no cell by tau gets its best-covered "
+    "cell(s) as tokens (best-covered), or none (none: format 1.0's rule).",
+    "teacher_mode": "crop (default): SAM 3D's 1.2x mask-box crop, padded square at 518 px, resampled back to "
+    "the student's cells; full: the whole frame.",
+    "teacher_inputs": "image: SAM 3D's RGB branch; image+mask: also its mask branch, each token "
+    "L2-normalised and concatenated (D_T doubles).",
+    "teacher_projection": "Apply SAM 3D's trained projection_nets + idx_emb per branch "
+    "(--no-teacher-projection: the DINOv2 tokens alone).",
+    "teacher_preset": "Named target settings that override mode, inputs and projection: sam3d (the "
+    "defaults) or dinov2-full (full-frame DINOv2, no projection: the baseline for ablations).",
     "token_dtype": "Stored target dtype.",
     "step_cache": "Step-output cache folder (default DIR/step_cache); may be shared between stores.",
     "models_dir": f"--preset tiny: where the tiny models are built (default {cache_help('models')}).",

@@ -12,6 +12,8 @@ from typing import Literal
 import pyarrow as pa
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+AssignmentMethod = Literal["gripper_events", "aligned", "vlm", "dataset_spans", "proportional", "single"]
+
 
 class _Model(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
@@ -23,6 +25,11 @@ class SubtaskSpec(_Model):
     text: str = Field(min_length=1, description="The subtask in words, e.g. 'pick up the black bowl'.")
     target: str = Field(min_length=1, description="The manipulated object, a phrase a detector can ground.")
     destination: str | None = Field(None, description="The place or receptacle, when there is one.")
+    kind: Literal["grasp", "contact"] | None = Field(
+        None,
+        description="grasp: the object is held (pick, place, put, stack, move); contact: the hand acts on it "
+        "without holding it (push, close, turn, press); None: either, or unknown ('open the drawer').",
+    )
 
 
 class Subtask(SubtaskSpec):
@@ -44,15 +51,26 @@ class EpisodeSubtasks(_Model):
     """An episode's instruction split into ordered subtasks that tile its frames."""
 
     episode_index: int = Field(ge=0)
-    instruction: str
+    instruction: str = Field(description="The instruction decomposed: the episode's own, or its override.")
+    source_instruction: str | None = Field(
+        None, description="The dataset's own instruction, when --instruction or --task-map replaced it."
+    )
     length: int = Field(ge=1, description="Frames in the episode.")
     subtasks: list[Subtask] = Field(min_length=1)
     backend: str = Field(
         description="Decomposer that produced the subtasks: rules, openai:<model>, local:<path>, "
         "or '<backend>+rules-fallback' when the rules replaced an invalid LLM answer."
     )
-    assignment: Literal["gripper_events", "proportional", "dataset_spans", "single"] = Field(
-        description="How frames were assigned to subtasks."
+    assignment: AssignmentMethod = Field(
+        description="How frames were assigned to subtasks: gripper_events (one grasp cycle per subtask), "
+        "aligned (grasp cycles and hand-open contacts aligned to the subtasks' kinds), vlm (the spans a "
+        "vision-language model gave), dataset_spans, proportional (no usable signal; the note says why), "
+        "single (one subtask)."
+    )
+    boundaries: list[str] | None = Field(
+        None,
+        description="Per boundary between consecutive subtasks, the evidence that set it: grasp, release, "
+        "contact, vlm, dataset, proportional. None in stores written before it was recorded.",
     )
     note: str | None = Field(None, description="Why a fallback was taken, when one was.")
 
@@ -69,6 +87,11 @@ class EpisodeSubtasks(_Model):
         if expected != self.length:
             raise ValueError(
                 f"episode {self.episode_index}: subtasks end at frame {expected - 1}, length is {self.length}"
+            )
+        if self.boundaries is not None and len(self.boundaries) != len(self.subtasks) - 1:
+            raise ValueError(
+                f"episode {self.episode_index}: {len(self.boundaries)} boundary evidence entries for "
+                f"{len(self.subtasks)} subtasks (expected {len(self.subtasks) - 1})"
             )
         return self
 

@@ -1,6 +1,7 @@
 """A store written before the `sam3d` namespace (format 1.0, by `sam3d annotate --preset tiny` on a ROS 1 bag,
 kept in tests/fixtures/data/store_v1_0/ with the bag and its mapping) still verifies, still trains, and
-annotating the same bag now writes the same bytes."""
+annotating the same bag with 1.0's target settings gives the same supervision: the same frames, masks and
+target bytes, and the same subtasks but for the fields added since."""
 
 from __future__ import annotations
 
@@ -41,35 +42,57 @@ def test_old_store_verifies_and_trains(tmp_path, old_store):
     assert (run / "checkpoints" / "last" / "pretrained_model" / "model.safetensors").is_file()
 
 
-def test_annotating_the_same_bag_writes_the_same_store(tmp_path):
+# The settings that reproduce a format-1.0 store's targets: the full-frame DINOv2 teacher without projection
+# (the 1.0 defaults; today's default is SAM 3D's crop view) and the token rule without the small-object
+# fallback. At these values the steps' configs (and so their hashes) are what 1.0 recorded.
+V1_0_TARGETS = ("--teacher-mode", "full", "--no-teacher-projection", "--token-fallback", "none")
+# What format 1.1 added to each subtasks file: the dataset's own text when an override replaced it, each
+# subtask's kind, and the evidence behind each boundary.
+NEW_SUBTASK_KEYS = ("source_instruction", "boundaries")
+
+
+def test_annotating_the_same_bag_gives_the_same_supervision(tmp_path):
+    """Frames, masks and targets byte for byte; subtasks the same but for the 1.1 fields."""
     out = tmp_path / "store"
     res = _sam3d(
         "annotate", str(FIXTURE / "run.bag"), "--mapping", str(FIXTURE / "mapping.toml"),
         "--out", str(out), "--preset", "tiny", "--models-dir", str(tmp_path / "models"), "--no-progress",
+        *V1_0_TARGETS,
     )  # fmt: skip
     assert res.returncode == 0, res.stdout + res.stderr
     old, new = FIXTURE / "store", out
     files = sorted(p.relative_to(old) for kind in STABLE for p in (old / kind).rglob("*") if p.is_file())
     assert len(files) == 6
     for rel in files:
-        assert (new / rel).read_bytes() == (old / rel).read_bytes(), rel
-    # The journal's `done` lines carry each episode file's sha256: the same lines, in the same order.
-    assert (new / "journal.jsonl").read_text() == (old / "journal.jsonl").read_text()
-    # Step records and the config-only cache key (the subtasks step's) are unchanged. The one exception is
-    # the tiny random teacher's file sha256: that store's teacher was written while safetensors' metadata
-    # order still varied from process to process (two keys; now one), so its bytes were one of two.
+        if rel.parts[0] != "subtasks":
+            assert (new / rel).read_bytes() == (old / rel).read_bytes(), rel
+            continue
+        was, now = json.loads((old / rel).read_text()), json.loads((new / rel).read_text())
+        assert now["source_instruction"] is None and now["boundaries"] == []  # one subtask each
+        assert [s.pop("kind") for s in now["subtasks"]] == ["grasp"] * len(was["subtasks"])
+        assert {k: v for k, v in now.items() if k not in NEW_SUBTASK_KEYS} == was, rel
+
+    # The journal's `done` lines carry each episode file's sha256: the same, but for the subtasks files.
+    def journal(store):
+        lines = [json.loads(line) for line in (store / "journal.jsonl").read_text().splitlines()]
+        for e in lines:
+            e["files"] = {k: v for k, v in e["files"].items() if not k.startswith("subtasks/")}
+        return lines
+
+    assert journal(new) == journal(old)
     m_old, m_new = (json.loads((s / "manifest.json").read_text()) for s in (old, new))
 
     def records(m):
         out = []
         for s in m["steps"]:
+            # The tiny random teacher's file sha256 differs: its folder now also holds SAM 3D's mask branch
+            # (the image branch's weights, which made these targets, are drawn first and are unchanged).
             config = {k: v for k, v in s["config"].items() if k != "weights_sha256"}
-            out.append(
-                (s["name"], s["version"], config, [Path(i).name for i in s["model_ids"]])
-            )  # ids: local paths
+            out.append((s["name"], config, [Path(i).name for i in s["model_ids"]]))  # ids: local paths
         return out
 
     assert records(m_new) == records(m_old)
-    assert [s["config_hash"] for s in m_new["steps"][:2]] == [s["config_hash"] for s in m_old["steps"][:2]]
-    key = lambda s: sorted(p.name for p in (s / "step_cache").iterdir() if p.name.startswith("subtasks"))  # noqa: E731
-    assert key(new) == key(old)
+    # The grounding step's config hash is 1.0's; the subtasks step's version moved (1+1 -> 1+2: the
+    # kind-aware assignment), so its cache entry is a new one.
+    assert m_new["steps"][1]["config_hash"] == m_old["steps"][1]["config_hash"]
+    assert [s["version"] for s in m_new["steps"]][1:] == [s["version"] for s in m_old["steps"]][1:]

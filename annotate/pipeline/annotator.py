@@ -18,7 +18,7 @@ import numpy as np
 from sam3d.annotate.pipeline.cache import StepCache
 from sam3d.annotate.pipeline.step import KINDS, EpisodeWork, Step, step_key
 from sam3d.errors import FailedError
-from sam3d.schemas import codec
+from sam3d.schemas import codec, grid
 from sam3d.schemas.fileio import atomic_write
 from sam3d.schemas.records import EpisodeSubtasks
 
@@ -130,12 +130,16 @@ class EpisodeAnnotator:
                 areas.append(codec.rle_area(row["mask_rle"]) / max(1, row["mask_height"] * row["mask_width"]))
             else:
                 missing += 1
+        # Frames whose object covers no cell by tau: their tokens come from the small-object fallback.
+        settings = next((getattr(s, "settings", None) for s in self.steps if s.name == "grounding"), None)
+        small = grid.small_object_count(g.rows, settings.grid, settings.token_mask) if settings else 0
         record = {
             "episode_index": work.episode_index,
             "frames": subtasks.length,
             "camera_frames": len(rows),
             "calls": calls,
             "frames_without_target": missing,
+            "frames_small_object": small,
             "mask_area_sum": float(np.sum(areas)) if areas else 0.0,
             "masks": len(areas),
             "object_tokens": int(sum(len(x) for x in t.tokens)),

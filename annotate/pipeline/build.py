@@ -63,32 +63,27 @@ def ensure_tiny_teacher(root: Path) -> Path:
 
 
 def token_rule(cfg: AnnotateConfig) -> TokenMaskRule:
-    return TokenMaskRule(tau=cfg.tau, dilation=cfg.dilation)
+    return TokenMaskRule(tau=cfg.tau, dilation=cfg.dilation, fallback=cfg.token_fallback)
 
 
-def build_steps(cfg: AnnotateConfig, paths: ModelPaths, grid: StudentGrid = StudentGrid()) -> list[Step]:
-    """The steps the pipeline runs, in order: subtasks -> grounding -> teacher, models loaded on
-    `cfg.device`."""
-    # Our progress display is the one to watch; transformers' per-model "Loading weights" bars are noise.
-    from transformers.utils import logging as hf_logging
-
-    from sam3d.annotate.grounding.detect import load_detector
-    from sam3d.annotate.grounding.segment import load_segmenter
-    from sam3d.annotate.grounding.step import GroundingConfig, GroundingStep
-    from sam3d.annotate.subtasks.config import SubtasksConfig, UsageError, build_decomposer
+def build_subtask_step(cfg: AnnotateConfig):
+    """The subtasks step the config names (no model is loaded here: an LLM or VLM loads on first use),
+    with the instruction overrides; cheap, so `run` builds it first to check every instruction."""
+    from sam3d.annotate.subtasks.config import SubtasksConfig, UsageError, build_decomposer, uses_vision
     from sam3d.annotate.subtasks.step import SubtaskStep
     from sam3d.annotate.subtasks.temporal import AssignmentConfig
-    from sam3d.annotate.teacher import TargetConfig, TeacherStep, load_teacher
-    from sam3d.device import resolve_device
 
-    hf_logging.disable_progress_bar()
     scfg = SubtasksConfig(
         backend=cfg.llm,
         url=cfg.llm_url,
         model=cfg.llm_model,
         model_path=cfg.llm_model_path,
         fallback=cfg.llm_fallback,
+        vision=cfg.llm_vision,
+        max_subtasks=cfg.max_subtasks,
         cache_dir=cfg.step_cache_dir / "llm" if cfg.llm != "rules" else None,
+        override_instruction=cfg.instruction,
+        task_map=cfg.task_map,
     )
     try:
         decomposer = build_decomposer(scfg)
@@ -96,6 +91,7 @@ def build_steps(cfg: AnnotateConfig, paths: ModelPaths, grid: StudentGrid = Stud
         raise ConfigError(
             str(e)
             .replace("--backend", "--llm")
+            .replace("--vision", "--llm-vision")
             .replace("--model-path", "--llm-model-path")
             .replace("--model ", "--llm-model ")
         ) from None
@@ -104,7 +100,28 @@ def build_steps(cfg: AnnotateConfig, paths: ModelPaths, grid: StudentGrid = Stud
         "openai": f"openai:{cfg.llm_model}",
         "local": f"local:{cfg.llm_model_path}",
     }[cfg.llm]
-    subtasks = SubtaskStep(decomposer=decomposer, assignment=AssignmentConfig(), model_id=model_id)
+    if uses_vision(scfg):
+        model_id = f"vlm-{model_id}"
+    return SubtaskStep(decomposer=decomposer, assignment=AssignmentConfig(), model_id=model_id)
+
+
+def build_steps(
+    cfg: AnnotateConfig, paths: ModelPaths, grid: StudentGrid = StudentGrid(), subtasks: Step | None = None
+) -> list[Step]:
+    """The steps the pipeline runs, in order: subtasks -> grounding -> teacher, models loaded on
+    `cfg.device` (`subtasks`: the step `build_subtask_step` made already)."""
+    # Our progress display is the one to watch; transformers' per-model "Loading weights" bars are noise.
+    from transformers.utils import logging as hf_logging
+
+    from sam3d.annotate.grounding.detect import load_detector
+    from sam3d.annotate.grounding.segment import load_segmenter
+    from sam3d.annotate.grounding.step import GroundingConfig, GroundingStep
+    from sam3d.annotate.teacher import TargetConfig, TeacherStep, load_teacher
+    from sam3d.device import resolve_device
+
+    hf_logging.disable_progress_bar()
+    if subtasks is None:
+        subtasks = build_subtask_step(cfg)
 
     device = resolve_device(cfg.device)
     detector = load_detector(paths.detector, device=device, dtype=cfg.dtype, batch_size=cfg.batch_size)
@@ -123,6 +140,10 @@ def build_steps(cfg: AnnotateConfig, paths: ModelPaths, grid: StudentGrid = Stud
     )
     teacher = load_teacher(paths.teacher, device=device, dtype=teacher_dtype)
     tcfg = TargetConfig(
-        input_mode=cfg.teacher_mode, projection=cfg.teacher_projection, batch_size=cfg.batch_size
+        input_mode=cfg.teacher_mode,
+        inputs=cfg.teacher_inputs,
+        projection=cfg.teacher_projection,
+        preset=cfg.teacher_preset,
+        batch_size=cfg.batch_size,
     )
     return [subtasks, grounding, TeacherStep(teacher, tcfg, grid)]

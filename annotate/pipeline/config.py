@@ -17,7 +17,7 @@ from typing import Any, Literal
 
 from sam3d.annotate.grounding.track import GroundingConfig
 from sam3d.annotate.pipeline.plan import EpisodeRange, Shard
-from sam3d.annotate.subtasks.config import Backend, SubtasksConfig
+from sam3d.annotate.subtasks.config import Backend, SubtasksConfig, Vision
 from sam3d.errors import UserError
 from sam3d.schemas.fileio import cache_root
 from sam3d.schemas.manifest import TokenMaskRule
@@ -25,6 +25,9 @@ from sam3d.schemas.manifest import TokenMaskRule
 PRESETS = ("tiny", "default")
 Executor = Literal["local", "ray"]
 TeacherMode = Literal["full", "crop"]  # the whole frame, or SAM 3D's 1.2x mask-box crop
+TeacherInputs = Literal["image", "image+mask"]  # the RGB branch, or also SAM 3D's mask branch
+TeacherPreset = Literal["sam3d", "dinov2-full"]  # named target settings (annotate.teacher.TARGET_PRESETS)
+TokenFallback = Literal["best-covered", "none"]  # a mask too small for any cell by tau: best cells, or none
 TokenDtype = Literal["float16", "float32", "int8"]
 
 
@@ -63,6 +66,11 @@ class AnnotateConfig:
     llm_url: str = SubtasksConfig.url
     llm_model_path: Path | None = SubtasksConfig.model_path  # local: a transformers causal LM folder
     llm_fallback: bool = SubtasksConfig.fallback  # an LLM that fails validation falls back to the rules
+    llm_vision: Vision = SubtasksConfig.vision  # the LLM is shown contact sheets of the episode (a VLM)
+    max_subtasks: int = SubtasksConfig.max_subtasks
+    # instruction overrides (recorded in the subtasks step's config)
+    instruction: str | None = SubtasksConfig.override_instruction  # every episode's instruction
+    task_map: Path | None = SubtasksConfig.task_map  # TOML: task string -> instruction or subtasks
     # grounding
     detector: str | None = None  # hub id or folder; None: the preset's
     segmenter: str | None = None
@@ -73,10 +81,14 @@ class AnnotateConfig:
     # token masks
     tau: float = TokenMaskRule.model_fields["tau"].default
     dilation: int = TokenMaskRule.model_fields["dilation"].default
+    token_fallback: TokenFallback = TokenMaskRule.model_fields["fallback"].default
     # teacher
     teacher: str | None = None  # converted SAM 3D teacher folder (or a DINOv2 one); None: the preset's
-    teacher_mode: TeacherMode = "full"
-    teacher_projection: bool = False
+    # Defaults: SAM 3D's own view of the object (annotate.teacher.TargetConfig's defaults).
+    teacher_mode: TeacherMode = "crop"
+    teacher_inputs: TeacherInputs = "image"
+    teacher_projection: bool = True
+    teacher_preset: TeacherPreset | None = None  # when given, sets mode, inputs and projection
     token_dtype: TokenDtype = "float16"
     extra: dict[str, Any] = field(default_factory=dict)  # forward-compatible knobs, recorded verbatim
 

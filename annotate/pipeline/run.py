@@ -31,7 +31,7 @@ from sam3d.annotate.pipeline.summary import (
     format_summary,
     record_path,
 )
-from sam3d.errors import UserError
+from sam3d.errors import EXIT_BAD_INPUT, UserError, exit_code_of
 from sam3d.schemas import layout
 from sam3d.schemas.fileio import atomic_write
 from sam3d.schemas.manifest import Manifest, StudentGrid, TokenPackSpec
@@ -127,7 +127,67 @@ def _open_writer(out: Path, manifest: Manifest) -> StoreWriter:
 
 
 def run(cfg: AnnotateConfig, echo=print) -> dict[str, Any]:
-    """Annotate `cfg.dataset` into `cfg.out`; returns the summary (or, with dry_run, the estimate)."""
+    """Annotate `cfg.dataset` into `cfg.out`; returns the summary (or, with dry_run, the estimate).
+
+    Bad input (exit 2) found before the store's manifest is written leaves `--out` as it was found: a
+    folder this run created is removed, and in a folder that was there, what this run added (the lock,
+    a conversion) is removed."""
+    out = Path(cfg.out)
+    found = {p.name for p in out.iterdir()} if out.is_dir() else None
+    try:
+        return _run(cfg, echo)
+    except BaseException as e:
+        if exit_code_of(e) == EXIT_BAD_INPUT:
+            _leave_as_found(out, found)
+        raise
+
+
+def _leave_as_found(out: Path, found: set[str] | None) -> None:
+    """Undo what a run that stopped on bad input wrote, unless it got as far as a store (which then
+    verifies incomplete, and resumes)."""
+    if not out.is_dir() or (layout.MANIFEST not in (found or set()) and (out / layout.MANIFEST).exists()):
+        return
+    if found is None:
+        shutil.rmtree(out, ignore_errors=True)
+        return
+    for p in out.iterdir():
+        if p.name not in found and p.name in {journal.LOCK_FILE, CONVERSION_KEY, layout.DATASET_DIR}:
+            if p.is_dir():
+                shutil.rmtree(p, ignore_errors=True)
+            else:
+                p.unlink(missing_ok=True)
+        elif p.name not in found and p.name.startswith(f".{layout.DATASET_DIR}.partial-") and p.is_dir():
+            shutil.rmtree(p, ignore_errors=True)  # a conversion's temporary folder
+
+
+def _check_instructions(step, view, episodes: list[int]) -> None:
+    """Decompose every selected episode's instruction with the rules before anything is written: one they
+    cannot turn into subtasks with a target is bad input (exit 2) naming the episode, the instruction and
+    the ways out. An LLM's or VLM's answers are asked for during the run instead (they cost calls)."""
+    from sam3d.annotate.subtasks.rules import NoTargetError
+
+    if step.decomposer.describe().get("backend") != "rules":
+        return
+    seen: dict[str, list[int]] = {}
+    for e in episodes:
+        seen.setdefault(view.episodes[e].task.strip(), []).append(e)
+    for task, eps in seen.items():
+        try:
+            step.decomposer.decompose(task)
+        except NoTargetError as err:
+            # An episode with dataset spans (LeRobot 0.6 subtask rows, CALVIN windows) decomposes their
+            # texts instead of its task: the run decides for those.
+            bad = [ep.episode_index for ep in view.episodes_of(eps) if not _has_spans(ep)]
+            if bad:
+                more = f" (and {len(bad) - 1} more episode(s) with this task)" if len(bad) > 1 else ""
+                raise NoTargetError(f"{view.root} episode {bad[0]}{more}: {err}") from None
+
+
+def _has_spans(episode) -> bool:
+    return sum(1 for s in (getattr(episode, "spans", None) or ()) if getattr(s, "text", "").strip()) >= 2
+
+
+def _run(cfg: AnnotateConfig, echo) -> dict[str, Any]:
     started = time.time()
     out = Path(cfg.out)
     _check_out(out, cfg.overwrite)
@@ -169,8 +229,10 @@ def run(cfg: AnnotateConfig, echo=print) -> dict[str, Any]:
         echo(format_estimate(est, cfg.preset))
         return est
 
-    from sam3d.annotate.pipeline.build import build_steps, model_paths
+    from sam3d.annotate.pipeline.build import build_steps, build_subtask_step, model_paths
 
+    subtask_step = build_subtask_step(cfg)
+    _check_instructions(subtask_step, view, mine)
     if cfg.overwrite and out.is_dir() and {p.name for p in out.iterdir()} & STORE_FILES:
         echo(f"--overwrite: removing the store in {out} (the step cache is kept)")
         _clear_store(out)
@@ -178,7 +240,7 @@ def run(cfg: AnnotateConfig, echo=print) -> dict[str, Any]:
     ray_mode = cfg.executor == "ray"
     # The driver needs the steps' records (weight hashes, teacher spec) for the manifest; in Ray mode the
     # actors load their own copies on their devices, the driver's stays on the CPU.
-    steps = build_steps(cfg.replace(device="cpu") if ray_mode else cfg, paths, grid)
+    steps = build_steps(cfg.replace(device="cpu") if ray_mode else cfg, paths, grid, subtasks=subtask_step)
     manifest = _manifest(cfg, view, selection, cameras, steps, grid)
     out.mkdir(parents=True, exist_ok=True)
     with journal.journal_lock(out):

@@ -1,11 +1,14 @@
 """The run's progress display (per-stage rates, ETA) and `annotate_summary.json`.
 
-Counts (`episodes`, `frames`, `camera_frames`, `calls`, `frames_without_target`, `mean_mask_area`) cover
+Counts (`episodes`, `frames`, `camera_frames`, `calls`, `frames_without_target`, `frames_small_object`,
+`mean_mask_area`) cover
 the store's finished episodes of the run's selection and come from the per-episode records
 (`DIR/annotate/chunk-*/episode_*.json`): `calls` are the model invocations it took to produce them, the
 same whether an output was computed in this run or reused from the step cache, so the figure matches a
 `--dry-run` estimate. `seconds` are this run's wall seconds per stage (`decode`, `llm`, `detector`,
-`segmenter`, `teacher`, `write`), `run` what this invocation did.
+`segmenter`, `teacher`, `write`), `run` what this invocation did. `assignment` counts the finished
+episodes by how their frames were assigned to subtasks (every method, zeros included), read from the
+store's subtasks files.
 """
 
 from __future__ import annotations
@@ -18,11 +21,12 @@ from pathlib import Path
 from typing import Any
 
 from sam3d.annotate.pipeline.step import KINDS
-from sam3d.schemas.layout import chunk_of
+from sam3d.schemas.layout import chunk_of, episode_path
 
 RECORDS_DIR = "annotate"
 SUMMARY = "annotate_summary.json"
 STAGES = ("decode", *KINDS, "write")
+ASSIGNMENT_METHODS = ("gripper_events", "aligned", "vlm", "dataset_spans", "proportional", "single")
 
 
 def record_path(root: Path, episode: int) -> Path:
@@ -37,6 +41,18 @@ def read_records(root: Path, episodes) -> dict[int, dict]:
         except (OSError, ValueError):
             continue
     return out
+
+
+def assignment_counts(root: Path, episodes) -> dict[str, int]:
+    """Episodes per frame-assignment method (`EpisodeSubtasks.assignment`), every method present."""
+    counts = dict.fromkeys(ASSIGNMENT_METHODS, 0)
+    for e in episodes:
+        try:
+            method = json.loads((Path(root) / episode_path("subtasks", e)).read_text())["assignment"]
+        except (OSError, ValueError, KeyError, TypeError):
+            continue
+        counts[method] = counts.get(method, 0) + 1
+    return counts
 
 
 def store_bytes(root: Path) -> int:
@@ -103,8 +119,11 @@ def build_summary(
         "frames": sum(r["frames"] for r in recs.values()),
         "camera_frames": sum(r["camera_frames"] for r in recs.values()),
         "calls": calls,
+        "assignment": assignment_counts(root, sorted(recs)),
         "seconds": {k: round(totals.seconds.get(k, 0.0), 4) for k in STAGES} | {"wall": round(wall, 4)},
         "frames_without_target": sum(r["frames_without_target"] for r in recs.values()),
+        # Older records (before the small-object fallback) have no count: 0.
+        "frames_small_object": sum(r.get("frames_small_object", 0) for r in recs.values()),
         "mean_mask_area": round(area / masks, 6) if masks else None,
         "object_tokens": sum(r["object_tokens"] for r in recs.values()),
         "store_bytes": store_bytes(root),
@@ -122,7 +141,8 @@ def format_summary(s: dict[str, Any]) -> str:
     sec = s["seconds"]
     lines = [
         f"episodes {s['episodes']}/{s['episodes_planned']}  frames {s['frames']}  camera-frames {s['camera_frames']}  "
-        f"without target {s['frames_without_target']}  mean mask area "
+        f"without target {s['frames_without_target']}  small object {s.get('frames_small_object', 0)}  "
+        "mean mask area "
         + ("-" if s["mean_mask_area"] is None else f"{100 * s['mean_mask_area']:.2f} %"),
         "calls  " + "  ".join(f"{k} {v}" for k, v in s["calls"].items()),
         "seconds  " + "  ".join(f"{k} {v:.2f}" for k, v in sec.items()),

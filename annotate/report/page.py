@@ -13,10 +13,23 @@ from sam3d.annotate.report.stats import EpisodeStats
 from sam3d.schemas.fileio import atomic_write
 
 
+def boundary_labels(stats: EpisodeStats) -> list[tuple[int, str]]:
+    """(first frame of the next subtask, the evidence that set it) per boundary; "?" where the store did
+    not record it."""
+    subs = stats.subtasks[1:]
+    ev = stats.boundaries if stats.boundaries and len(stats.boundaries) == len(subs) else ["?"] * len(subs)
+    return [(int(s["start_frame"]), e) for s, e in zip(subs, ev, strict=True)]
+
+
 def _timeline_svg(stats: EpisodeStats, cameras: list[str], width: int = 900) -> str:
     n = max(1, stats.frames)
     x = lambda f: f / n * width  # noqa: E731
-    rows = [f'<svg width="{width}" height="{30 + 14 * len(cameras)}" class="tl">']
+    top = 14  # the method and the boundaries' evidence above the subtask bar
+    rows = [
+        f'<svg width="{width}" height="{top + 30 + 14 * len(cameras)}" class="tl">',
+        f'<text x="2" y="10" font-size="10">{html.escape(stats.assignment)}</text>',
+        f'<g transform="translate(0,{top})">',
+    ]
     for k, s in enumerate(stats.subtasks):
         r, g, b = PALETTE[k % len(PALETTE)]
         x0, x1 = x(s["start_frame"]), x(s["end_frame"] + 1)
@@ -36,6 +49,14 @@ def _timeline_svg(stats: EpisodeStats, cameras: list[str], width: int = 900) -> 
                 f'<rect x="{x(f):.1f}" y="{y}" width="{max(1.5, width / n):.1f}" height="10" fill="#d00">'
                 f"<title>{html.escape(cam)} frame {f}: no target</title></rect>"
             )
+    rows.append("</g>")
+    for f, ev in boundary_labels(stats):
+        bx = x(f)
+        rows.append(
+            f'<line x1="{bx:.1f}" y1="{top - 3}" x2="{bx:.1f}" y2="{top + 24}" stroke="#000" stroke-width="2">'
+            f"<title>boundary at frame {f}: {html.escape(ev)}</title></line>"
+            f'<text x="{bx + 2:.1f}" y="10" font-size="10" class="bd">{html.escape(ev)} @{f}</text>'
+        )
     rows.append("</svg>")
     return "".join(rows)
 
@@ -55,8 +76,10 @@ def write_report(
         f"<p>{len(stats)} episodes, {total_cf} camera-frames, {total_missing} without target "
         f"({100 * total_missing / max(1, total_cf):.1f} %). Cameras: {html.escape(', '.join(cams))}. "
         f"Teacher {html.escape(manifest.teacher.name)} (D_T {manifest.teacher.dim}); token rule tau "
-        f"{manifest.token_mask.tau}, dilation {manifest.token_mask.dilation}. Timeline: subtasks coloured; "
-        "below, one strip per camera, red where the target was not found.</p>",
+        f"{manifest.token_mask.tau}, dilation {manifest.token_mask.dilation}. Timeline: subtasks coloured, "
+        "the frame assignment's method above them and at each boundary the evidence that set it (grasp, "
+        "release, contact, vlm, dataset, proportional); below, one strip per camera, red where the target "
+        "was not found.</p>",
         "<h2>Episodes, worst first</h2><table><tr><th>episode</th><th>frames</th><th>no target</th>"
         "<th>mean mask area</th><th>min mask area</th><th>tokens / frame</th><th>subtasks</th>"
         "<th>backend / assignment</th><th>note</th></tr>",
@@ -76,7 +99,12 @@ def write_report(
         )
     parts.append("</table><h2>Subtask timelines</h2>")
     for s in stats:
-        parts.append(f"<h3 id='ep{s.episode_index}'>Episode {s.episode_index}</h3>{_timeline_svg(s, cams)}")
+        bounds = ", ".join(f"frame {f}: {html.escape(e)}" for f, e in boundary_labels(s)) or "none"
+        parts.append(
+            f"<h3 id='ep{s.episode_index}'>Episode {s.episode_index}</h3>"
+            f"<p class='assign'>assignment <b>{html.escape(s.assignment)}</b>; boundaries: {bounds}</p>"
+            f"{_timeline_svg(s, cams)}"
+        )
         parts.append("<ol start='0'>")
         for sub in s.subtasks:
             dest = f", destination {html.escape(sub['destination'])}" if sub.get("destination") else ""

@@ -33,6 +33,7 @@ class EpisodeStats:
     subtasks: list[dict] = field(default_factory=list)
     backend: str = ""
     assignment: str = ""
+    boundaries: list[str] | None = None  # per boundary, the evidence that set it (None: not recorded)
     note: str | None = None
     no_target_frames: dict[str, list[int]] = field(default_factory=dict)  # camera -> frame indices
 
@@ -76,6 +77,7 @@ def episode_stats(reader, episode: int) -> EpisodeStats:
         subtasks=[s.model_dump() for s in sub.subtasks],
         backend=sub.backend,
         assignment=sub.assignment,
+        boundaries=None if sub.boundaries is None else list(sub.boundaries),
         note=sub.note,
         no_target_frames=missing,
     )

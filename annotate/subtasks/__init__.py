@@ -24,8 +24,9 @@ from sam3d.annotate.subtasks.lerobot_language import (
     write_lerobot_language,
 )
 from sam3d.annotate.subtasks.output import SubtaskOutputError, parse_subtasks, subtasks_json_schema
+from sam3d.annotate.subtasks.overrides import OverrideDecomposer, TaskMap, TaskMapError, load_task_map
 from sam3d.annotate.subtasks.prompt import Prompt, load_prompt
-from sam3d.annotate.subtasks.rules import RuleParseError, decompose_rules
+from sam3d.annotate.subtasks.rules import NoTargetError, RuleParseError, decompose_rules
 from sam3d.annotate.subtasks.step import EpisodeInput, SubtaskEpisode, SubtaskStep
 from sam3d.annotate.subtasks.temporal import (
     Assignment,
@@ -34,6 +35,7 @@ from sam3d.annotate.subtasks.temporal import (
     detect_gripper_events,
     frame_subtask_index,
 )
+from sam3d.annotate.subtasks.vlm import LocalVisionBackend, VLMDecomposer
 
 __all__ = [
     "Assignment",
@@ -47,6 +49,9 @@ __all__ = [
     "LLMDecomposer",
     "LanguageWriteError",
     "LocalCausalLMBackend",
+    "LocalVisionBackend",
+    "NoTargetError",
+    "OverrideDecomposer",
     "OpenAIChatBackend",
     "Prompt",
     "RuleDecomposer",
@@ -55,11 +60,15 @@ __all__ = [
     "SubtaskEpisode",
     "SubtaskOutputError",
     "SubtaskStep",
+    "TaskMap",
+    "TaskMapError",
+    "VLMDecomposer",
     "assign_frames",
     "decompose_many",
     "decompose_rules",
     "detect_gripper_events",
     "frame_subtask_index",
+    "load_task_map",
     "load_prompt",
     "parse_subtasks",
     "read_lerobot_episodes",

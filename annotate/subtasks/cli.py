@@ -26,7 +26,15 @@ from sam3d.shell import cache_help, command_from, config_from, user_errors
 # on there; their defaults are SubtasksConfig's).
 LLM_HELP = {
     "backend": "Decomposer: the deterministic rules (default), openai (an OpenAI-compatible chat endpoint) "
-    "or local (a transformers causal LM).",
+    "or local (a transformers causal LM, or a vision-language model: see --vision).",
+    "vision": "Show the LLM the episode: contact sheets of keyframes per camera, times burned in. auto: a "
+    "local model whose config has a vision part is shown them, an endpoint is not; yes: also an endpoint "
+    "(a vision model); no: text only.",
+    "instruction": "Replace every episode's instruction with this one (e.g. when the dataset's task string "
+    "is vague: 'pick and place').",
+    "task_map": "TOML map from dataset task strings to instructions or explicit subtasks "
+    '([tasks] "pick and place" = "pick up the cube and place it in the box"; see the README). A task it '
+    "does not name keeps its own text.",
     "url": "openai: the endpoint's base URL (…/v1; /chat/completions is appended; the API key is read from "
     "$OPENAI_API_KEY by default).",
     "model": "openai: the model name the endpoint serves.",
@@ -38,10 +46,13 @@ LLM_HELP = {
 # Every option of `sam3d subtasks`, in --help order; type and default are SubtasksConfig's.
 OPTIONS = {
     "instruction": typer.Argument(help="The instruction to decompose (omit with --dataset)."),
-    "backend": LLM_HELP["backend"],
+    "backend": typer.Option("--llm", "--backend", help=LLM_HELP["backend"]),
+    "vision": LLM_HELP["vision"],
+    "override_instruction": typer.Option("--instruction", help=LLM_HELP["instruction"]),
+    "task_map": LLM_HELP["task_map"],
     "as_json": typer.Option(
         "--json",
-        help='Print exactly {"subtasks": [{"text", "target", "destination"}, ...]} '
+        help='Print exactly {"subtasks": [{"text", "target", "destination", "kind"}, ...]} '
         '(with --dataset: {"episodes": [...]}).',
     ),
     "url": LLM_HELP["url"],
@@ -86,7 +97,15 @@ def run(config: SubtasksConfig) -> dict[str, Any]:
         raise UsageError("give either an INSTRUCTION or --dataset ROOT")
     if config.dataset is None and (config.out is not None or config.write_lerobot_language):
         raise UsageError("--out and --write-lerobot-language need --dataset")
+    if config.dataset is None and (config.override_instruction is not None or config.task_map is not None):
+        raise UsageError(
+            "--instruction and --task-map override a dataset's instructions: they need --dataset"
+        )
     decomposer = build_decomposer(config)
+    if config.instruction is not None and decomposer.sees_frames:
+        raise UsageError(
+            "a vision-language model looks at an episode's frames: give --dataset (or --vision no)"
+        )
     if config.instruction is not None:
         try:
             d = decomposer.decompose(config.instruction)
@@ -94,7 +113,13 @@ def run(config: SubtasksConfig) -> dict[str, Any]:
             if config.backend == "rules":
                 raise UsageError(str(e)) from None
             raise
-        return {"subtasks": [s.model_dump() for s in d.subtasks], "_backend": d.backend, "_note": d.note}
+        from sam3d.annotate.subtasks.step import with_kinds
+
+        return {
+            "subtasks": [s.model_dump() for s in with_kinds(d.subtasks)],
+            "_backend": d.backend,
+            "_note": d.note,
+        }
     return _run_dataset(config, decomposer)
 
 
@@ -113,7 +138,12 @@ def _run_dataset(config: SubtasksConfig, decomposer) -> dict[str, Any]:
             gripper=config.gripper, gripper_index=config.gripper_index, boundary=config.boundary
         ),
     )
-    episodes = list(read_lerobot_episodes(root))
+    if decomposer.sees_frames:  # a VLM is shown keyframes: episodes that can decode their frames
+        from sam3d.annotate.ingest.lerobot import LeRobotSource
+
+        episodes = list(LeRobotSource(root).episodes())
+    else:
+        episodes = list(read_lerobot_episodes(root))
     if config.progress:
         from rich.progress import track
 

@@ -10,9 +10,9 @@ from typing import Any
 import jsonschema
 
 from sam3d.annotate.subtasks.phrases import DETERMINERS, TOKEN_RE, clean_phrase, singular
+from sam3d.annotate.subtasks.rules import DEFAULT_MAX_SUBTASKS  # one limit for the rules and the LLMs
 from sam3d.schemas.records import SubtaskSpec
 
-DEFAULT_MAX_SUBTASKS = 8
 MAX_TEXT_CHARS = 300
 MAX_PHRASE_CHARS = 80
 

@@ -41,13 +41,30 @@ from sam3d.annotate.subtasks.phrases import (
     match_prep,
     singular,
 )
+from sam3d.errors import UserError
 from sam3d.schemas.records import SubtaskSpec
 
 RULES_VERSION = "1"
+DEFAULT_MAX_SUBTASKS = 8  # the LLM path's limit too (`output.DEFAULT_MAX_SUBTASKS`)
+
+# The three ways out of an instruction the rules cannot turn into subtasks, named in every such error.
+WAYS_OUT = (
+    'give every episode an instruction the rules can read with --instruction "pick up the cube and place '
+    "it in the box\", map the dataset's task strings to instructions or to explicit subtasks with "
+    "--task-map FILE.toml, or let a vision-language model name the targets from the frames with "
+    "--llm openai|local"
+)
 
 
-class RuleParseError(ValueError):
-    """The instruction has no phrasing the rules understand (no object, or an unresolved pronoun)."""
+class RuleParseError(UserError, ValueError):
+    """The instruction has no phrasing the rules understand (no object, or an unresolved pronoun): bad
+    input, exit 2."""
+
+
+class NoTargetError(RuleParseError):
+    """The rules cannot turn the instruction into subtasks with a target object (no object, no
+    manipulation verb, another language, more subtasks than allowed). The message names the instruction
+    and the ways out (`WAYS_OUT`); the pipeline adds the episode."""
 
 
 # --- data -------------------------------------------------------------------------------------------
@@ -272,14 +289,58 @@ def _text(verb: list[str], obj: str, clause: _Clause, dest_override: str | None 
     return " ".join(w for w in parts if w)
 
 
-def decompose_rules(instruction: str) -> list[SubtaskSpec]:
-    """Split `instruction` into ordered subtasks with the rules (see the module docstring)."""
+def _short(text: str, n: int = 120) -> str:
+    text = " ".join(text.split())
+    return repr(text if len(text) <= n else text[:n] + f"... ({len(text)} characters)")
+
+
+def decompose_rules(instruction: str, max_subtasks: int = DEFAULT_MAX_SUBTASKS) -> list[SubtaskSpec]:
+    """Split `instruction` into ordered subtasks with the rules (see the module docstring). Raises
+    `NoTargetError` when they cannot (its message names the instruction and the ways out)."""
+    return decompose_rules_noted(instruction, max_subtasks)[0]
+
+
+def decompose_rules_noted(
+    instruction: str, max_subtasks: int = DEFAULT_MAX_SUBTASKS
+) -> tuple[list[SubtaskSpec], list[str]]:
+    """`decompose_rules` and its notes: the rules hold the LLM path's limits.
+
+    - A clause without a manipulation verb (`VERBS`) is not a subtask: it is dropped, with a note naming
+      it ("rm rf" in `put the bowl on the plate; rm -rf /`). When no clause has one, the text is not an
+      instruction the rules can read: `NoTargetError`.
+    - Text with no English words (another script: a Chinese instruction) is `NoTargetError`.
+    - More than `max_subtasks` subtasks is `NoTargetError` (an LLM answer with as many is rejected too).
+    """
+    try:
+        specs, notes = _decompose(instruction)
+    except NoTargetError:
+        raise
+    except RuleParseError as e:
+        raise NoTargetError(f"{e}; {WAYS_OUT}") from None
+    if len(specs) > max_subtasks:
+        raise NoTargetError(
+            f"instruction {_short(instruction)} gives {len(specs)} subtasks, more than the limit of "
+            f"{max_subtasks} (--max-subtasks); {WAYS_OUT}"
+        )
+    return specs, notes
+
+
+def _decompose(instruction: str) -> tuple[list[SubtaskSpec], list[str]]:
     tokens = TOKEN_RE.findall(instruction.lower())
-    if not tokens:
-        raise RuleParseError(f"instruction {instruction!r} has no words")
+    if not any(t[0].isalnum() for t in tokens):
+        unread = any(c.isalpha() for c in instruction)
+        raise NoTargetError(
+            f"instruction {_short(instruction)} "
+            + ("has no words the rules can read (they read English)" if unread else "has no words")
+            + f"; {WAYS_OUT}"
+        )
     items: list[_Item] = []
+    notes: list[str] = []
     for ctoks in _split_clauses(tokens):
         clause = _parse_clause(ctoks)
+        if clause.head not in VERBS:
+            notes.append(f"rules: dropped {' '.join(ctoks)!r}: no manipulation verb")
+            continue
         dest_words, dest_is_pronoun = _destination(clause)
         prev = items[-1] if items else None
         dest: str | None = clean_phrase(dest_words) if dest_words else None
@@ -366,5 +427,10 @@ def decompose_rules(instruction: str) -> list[SubtaskSpec]:
             if it.kind == "grasp":
                 it.kind = "done"
     if not items:
-        raise RuleParseError(f"instruction {instruction!r} names no action and no object")
-    return [SubtaskSpec(text=it.spec_text, target=it.target, destination=it.destination) for it in items]
+        raise NoTargetError(
+            f"instruction {_short(instruction)} names no manipulation verb the rules know"
+            + (f" ({'; '.join(notes)})" if notes else "")
+            + f"; {WAYS_OUT}"
+        )
+    specs = [SubtaskSpec(text=it.spec_text, target=it.target, destination=it.destination) for it in items]
+    return specs, notes

@@ -17,16 +17,18 @@ import numpy as np
 
 from sam3d.annotate.pipeline.step import EpisodeWork, StepOutput, step_record
 from sam3d.annotate.subtasks.decompose import Decomposer, Decomposition, RuleDecomposer
+from sam3d.annotate.subtasks.kinds import subtask_kind
 from sam3d.annotate.subtasks.temporal import (
     Assignment,
     AssignmentConfig,
     assign_frames,
     gripper_channel,
+    gripper_closed,
     tile_spans,
     to_subtasks,
 )
 from sam3d.schemas.manifest import StepRecord
-from sam3d.schemas.records import EpisodeSubtasks, Subtask
+from sam3d.schemas.records import EpisodeSubtasks, Subtask, SubtaskSpec
 
 
 class SpanLike(Protocol):
@@ -81,13 +83,16 @@ class SubtaskStep:
     """Decompose the episode's instruction, then assign every frame to a subtask.
 
     Dataset spans (>= 2 of them: CALVIN windows, LeRobot 0.6 subtask rows) take precedence: each span's own
-    text is decomposed and the span's frames go to its subtasks. Decompositions are memoised per instruction.
+    text is decomposed and the span's frames go to its subtasks. Decompositions are memoised per instruction,
+    except for a decomposer that sees the frames (a VLM): it gets the episode and every episode is its own.
+    A subtask without a kind gets the one its text implies (`kinds.subtask_kind`); the frame assignment gets
+    the whole state (finger width, hand motion) and the VLM's spans when there are some.
     """
 
     name: ClassVar[str] = "subtasks"
-    # "1+1": the pipeline's step version and the stage's, as stores and step caches recorded them while
-    # they were two classes.
-    version: ClassVar[str] = "1+1"
+    # "1+2": the pipeline's step version and the stage's, as stores and step caches recorded them while
+    # they were two classes ("+2": subtask kinds, the aligned assignment, boundary evidence).
+    version: ClassVar[str] = "1+2"
     needs: ClassVar[tuple[str, ...]] = ()
     cached: ClassVar[bool] = True
     decomposer: Decomposer = field(default_factory=RuleDecomposer)
@@ -112,13 +117,16 @@ class SubtaskStep:
     def record(self) -> StepRecord:
         return step_record(self, [self.model_id])
 
-    def decompose(self, instruction: str) -> Decomposition:
-        return self._decompose(instruction)[0]
+    def decompose(self, instruction: str, episode: Any = None) -> Decomposition:
+        return self._decompose(instruction, episode)[0]
 
-    def _decompose(self, instruction: str) -> tuple[Decomposition, int]:
+    def _decompose(self, instruction: str, episode: Any = None) -> tuple[Decomposition, int]:
         """(the decomposition, LLM answers asked for it: none when memoised or answered from the disk
         cache)."""
         key = instruction.strip()
+        if getattr(self.decomposer, "sees_frames", False):
+            d = self.decomposer.decompose(key, episode=episode)
+            return d, 0 if d.cached else len(d.attempts)
         with self._lock:
             hit = self._memo.get(key)
         if hit is not None:
@@ -147,34 +155,52 @@ class SubtaskStep:
         if length < 1:
             raise ValueError(f"episode {episode.episode_index} has no frames")
         cfg = self.assignment
+        full, names = _full_state(episode, length)
         state = _gripper_channel(getattr(episode, "state", None), getattr(episode, "state_names", None), cfg)
         action = _gripper_channel(
             getattr(episode, "action", None), getattr(episode, "action_names", None), cfg
         )
         spans = [s for s in (getattr(episode, "spans", None) or ()) if getattr(s, "text", "").strip()]
         if len(spans) >= 2:
-            return self._from_spans(episode, spans, state, action)
-        d, answers = self._decompose(episode.instruction)
-        specs = list(d.subtasks)
+            return self._from_spans(episode, spans, state, action, full, names)
+        d, answers = self._decompose(episode.instruction, episode)
+        specs = with_kinds(d.subtasks)
         notes = [d.note] if d.note else []
+        vlm = getattr(d, "spans", None)
         if len(specs) > length:
             notes.append(f"{len(specs)} subtasks for {length} frames: kept the first {length}")
             specs = specs[:length]
-        a = assign_frames(len(specs), length, state=state, action=action, config=cfg)
+            vlm = None if vlm is None else tuple(vlm)[:length]
+        a = assign_frames(
+            len(specs),
+            length,
+            state=state,
+            action=action,
+            config=cfg,
+            kinds=[s.kind for s in specs],
+            vlm_spans=vlm,
+            state_full=full,
+            state_names=names,
+        )
         if a.note:
             notes.append(a.note)
+        instruction, source = _instructions(episode.instruction, d)
         record = EpisodeSubtasks(
             episode_index=episode.episode_index,
-            instruction=episode.instruction,
+            instruction=instruction,
+            source_instruction=source,
             length=length,
             subtasks=to_subtasks(specs, a),
             backend=d.backend,
             assignment=a.method,
+            boundaries=list(a.evidence) if len(specs) > 1 else [],
             note="; ".join(notes) or None,
         )
         return record, answers
 
-    def _from_spans(self, episode: SubtaskEpisode, spans: list, state, action) -> tuple[EpisodeSubtasks, int]:
+    def _from_spans(
+        self, episode: SubtaskEpisode, spans: list, state, action, full, names
+    ) -> tuple[EpisodeSubtasks, int]:
         length = int(episode.length)
         ordered = sorted(spans, key=lambda s: int(s.start))
         tiled = tile_spans([(int(s.start), int(s.end)) for s in ordered], length)
@@ -182,27 +208,38 @@ class SubtaskStep:
         texts: dict[int, str] = {}
         for i, s in enumerate(ordered):
             texts.setdefault(0 if i == 0 else min(max(0, int(s.start)), length - 1), s.text)
+        # Closed flags over the whole episode: a span that starts with the hand closed would read its own
+        # polarity backwards.
+        state, action = (_closed_flags(x, length, self.assignment) for x in (state, action))
+        inner_cfg = dataclasses.replace(self.assignment, polarity="closed_high")
         subtasks: list[Subtask] = []
-        backends, notes, answers = [], [], 0
+        backends, notes, answers, evidence = [], [], 0, []
         for start, end in tiled:
-            d, asked = self._decompose(texts[start])
+            d, asked = self._decompose(texts[start], episode)
             answers += asked
             backends.append(d.backend)
             if d.note:
                 notes.append(d.note)
             n = min(len(d.subtasks), end - start + 1)
             sl = slice(start, end + 1)
+            specs = with_kinds(d.subtasks)[:n]
             inner = assign_frames(
                 n,
                 end - start + 1,
                 state=None if state is None else state[sl],
                 action=None if action is None else action[sl],
-                config=self.assignment,
+                config=inner_cfg,
+                kinds=[s.kind for s in specs],
+                state_full=None if full is None else full[sl],
+                state_names=names,
             )
             if inner.note and n > 1:
                 notes.append(f"span {start}-{end}: {inner.note}")
             shifted = Assignment(tuple((a + start, b + start) for a, b in inner.spans), inner.method)
-            subtasks.extend(to_subtasks(list(d.subtasks)[:n], shifted))
+            if subtasks:
+                evidence.append("dataset")
+            evidence.extend(inner.evidence)
+            subtasks.extend(to_subtasks(specs, shifted))
         backend = next((b for b in backends if b.endswith("+rules-fallback")), backends[0])
         record = EpisodeSubtasks(
             episode_index=episode.episode_index,
@@ -211,6 +248,40 @@ class SubtaskStep:
             subtasks=subtasks,
             backend=backend,
             assignment="dataset_spans",
+            boundaries=evidence,
             note="; ".join(notes) or None,
         )
         return record, answers
+
+
+def with_kinds(specs: Sequence[SubtaskSpec]) -> list[SubtaskSpec]:
+    """The specs, each with a kind: the decomposer's, else the one its text implies (None: either)."""
+    return [
+        s if s.kind is not None else s.model_copy(update={"kind": subtask_kind(s.text, s.target)})
+        for s in specs
+    ]
+
+
+def _closed_flags(channel: np.ndarray | None, length: int, cfg: AssignmentConfig) -> np.ndarray | None:
+    """A gripper channel as 0/1 closed flags read over the whole episode (unchanged if it cannot be)."""
+    if channel is None or np.ndim(channel) != 1 or np.shape(channel)[0] != length:
+        return channel
+    return gripper_closed(channel, cfg.polarity, cfg.min_hold).astype(np.float32)
+
+
+def _full_state(episode: Any, length: int) -> tuple[np.ndarray | None, tuple[str, ...] | None]:
+    """The episode's whole `(T, S)` state and its names, when it has one of the right length."""
+    st = getattr(episode, "state", None)
+    if st is None or np.ndim(st) != 2 or np.shape(st)[0] != length:
+        return None, None
+    names = getattr(episode, "state_names", None)
+    names = tuple(str(n) for n in names) if names is not None and len(names) == np.shape(st)[1] else None
+    return np.asarray(st), names
+
+
+def _instructions(own: str, d: Decomposition) -> tuple[str, str | None]:
+    """(the instruction decomposed, the episode's own when an override replaced it)."""
+    effective = getattr(d, "instruction", None)
+    if effective is None or effective == own:
+        return own, None
+    return effective, own

@@ -1,10 +1,13 @@
 """Temporal assignment: which subtask each frame of an episode belongs to.
 
-Default: gripper events. A close followed by an open is one grasp cycle (a pick-and-place); with as many
-cycles as subtasks, subtask k covers cycle k, and the boundary between two subtasks lies between the
-release of one and the grasp of the next (`boundary` = 0.5: half way). When the counts differ, or the
-episode has no usable gripper channel, the frames are split proportionally and the reason recorded.
-Spans a dataset already carries (CALVIN windows, LeRobot 0.6 subtask rows) take precedence.
+Gripper events first: a close followed by an open is one grasp cycle (a pick-and-place); with as many
+cycles that held something as subtasks (and no contact subtask), subtask k covers cycle k and the boundary
+lies `boundary` (0.5: half way) between the release of one and the grasp of the next, as before subtasks
+had kinds. Otherwise the episode's evidence (`evidence.py`: real grasp cycles, misses, hand-open contacts
+from the motion) is aligned to the subtasks' kinds (`align.py`), or the spans a VLM gave are used. The
+proportional split remains for an episode with no usable signal, its reason recorded. Spans a dataset
+already carries (CALVIN windows, LeRobot 0.6 subtask rows) take precedence. Every assignment names the
+evidence that set each boundary.
 """
 
 from __future__ import annotations
@@ -15,9 +18,19 @@ from typing import Literal
 
 import numpy as np
 
+from sam3d.annotate.subtasks.align import align_events, place_boundaries, vlm_spans_off_grasps
+from sam3d.annotate.subtasks.evidence import (
+    Event,
+    contact_events,
+    finger_width,
+    held_runs,
+    mirrored_fingers,
+    transit_signal,
+)
 from sam3d.schemas.records import Subtask, SubtaskSpec
 
-Method = Literal["gripper_events", "proportional", "dataset_spans", "single"]
+Method = Literal["gripper_events", "aligned", "vlm", "dataset_spans", "proportional", "single"]
+Evidence = Literal["grasp", "release", "contact", "pause", "vlm", "dataset", "proportional"]
 
 
 @dataclass(frozen=True)
@@ -58,6 +71,7 @@ class Assignment:
     spans: tuple[tuple[int, int], ...]  # inclusive (start_frame, end_frame) per subtask, tiling the episode
     method: Method
     note: str | None = None
+    evidence: tuple[str, ...] = ()  # per boundary (len(spans) - 1 entries): which evidence set it
 
 
 def gripper_closed(signal: np.ndarray, polarity: str = "auto", min_hold: int = 2) -> np.ndarray:
@@ -187,33 +201,58 @@ def assign_frames(
     action: np.ndarray | None = None,
     dataset_spans: Sequence[tuple[int, int]] | None = None,
     config: AssignmentConfig = AssignmentConfig(),
+    kinds: Sequence[str | None] | None = None,
+    vlm_spans: Sequence[tuple[int, int] | None] | None = None,
+    state_full: np.ndarray | None = None,
+    state_names: Sequence[str] | None = None,
 ) -> Assignment:
     """Assign the frames of a `length`-frame episode to `n_subtasks` ordered subtasks.
 
     `state` / `action`: `(T,)` gripper channels, or `(T, S)` / `(T, A)` arrays whose gripper is dimension
-    `config.gripper_index` (default: the last). `dataset_spans`:
-    inclusive (start, end) frames per subtask from the dataset, used when there is one per subtask.
+    `config.gripper_index` (default: the last). `state_full` / `state_names`: the whole state (finger
+    width, hand motion). `kinds`: per subtask "grasp", "contact" or None. `dataset_spans`: inclusive
+    (start, end) frames per subtask from the dataset, used when there is one per subtask. `vlm_spans`: per
+    subtask the inclusive span a vision-language model gave (None where it gave none).
+
+    Order: dataset spans; one real grasp cycle per subtask and no contact subtask (gripper_events, as
+    before kinds existed); VLM spans for every subtask (kept off held frames); the alignment of grasp
+    cycles and contacts to the subtasks' kinds (aligned); else a proportional split, its reason recorded.
     """
     if n_subtasks < 1:
         raise ValueError("no subtasks to assign")
     if length < n_subtasks:
         raise ValueError(f"{length} frames cannot hold {n_subtasks} subtasks")
+    kinds = list(kinds) if kinds is not None else [None] * n_subtasks
+    if len(kinds) != n_subtasks:
+        raise ValueError(f"{len(kinds)} kinds for {n_subtasks} subtasks")
     notes: list[str] = []
     if dataset_spans:
         tiled = tile_spans(dataset_spans, length)
         if len(tiled) == n_subtasks:
-            return Assignment(tuple(tiled), "dataset_spans")
+            return Assignment(tuple(tiled), "dataset_spans", evidence=("dataset",) * (n_subtasks - 1))
         notes.append(f"the dataset's {len(tiled)} span(s) do not match the {n_subtasks} subtasks")
     if n_subtasks == 1:
         return Assignment(((0, length - 1),), "single", "; ".join(notes) or None)
+
+    full = state_full if state_full is not None else (state if np.ndim(state) == 2 else None)
+    full = None if full is None or np.shape(full)[0] != length else np.asarray(full)
+    grip_idx = config.gripper_index
+    if grip_idx is None and full is not None and state_names is not None:
+        grip_idx = next((i for i, nm in enumerate(state_names) if "grip" in str(nm).lower()), None)
+    width = finger_width(full, grip_idx) if full is not None else None
+    if width is None and state is not None and np.ndim(state) == 1 and np.shape(state)[0] == length:
+        width = (np.asarray(state, np.float64), None)
 
     sources = {"auto": ("action", "state"), "action": ("action",), "state": ("state",), "none": ()}[
         config.gripper
     ]
     tried: list[str] = []
+    chosen: tuple[list[tuple[int, int]], list[bool]] | None = None
     for name in sources:
         raw = action if name == "action" else state
-        sig = gripper_channel(raw, config.gripper_index)
+        if raw is None and name == "state" and full is not None:
+            raw = full
+        sig = gripper_channel(raw, config.gripper_index if raw is not full else grip_idx)
         if sig is None:
             tried.append(f"no {name}")
             continue
@@ -221,19 +260,111 @@ def assign_frames(
             tried.append(f"{name} has {sig.shape[0]} frames, episode {length}")
             continue
         cycles = detect_gripper_events(sig, config.polarity, config.min_hold).cycles(length)
-        if len(cycles) == n_subtasks:
-            spans = spans_from_cycles(cycles, length, config.boundary)
+        held = held_runs(cycles, None if width is None else width[0], None if width is None else width[1])
+        real = [c for c, h in zip(cycles, held, strict=True) if h]
+        if len(real) == n_subtasks and len(real) == len(cycles) and "contact" not in kinds:
+            spans = spans_from_cycles(real, length, config.boundary)
             note = "; ".join(notes) or None
-            return Assignment(tuple(spans), "gripper_events", note)
+            return Assignment(tuple(spans), "gripper_events", note, ("grasp",) * (n_subtasks - 1))
         where = (
             name
             if np.ndim(raw) == 1
             else f"{name}[{-1 if config.gripper_index is None else config.gripper_index}]"
         )
-        tried.append(f"{len(cycles)} grasp cycle(s) in the {where} gripper channel")
+        missed = len(cycles) - len(real)
+        tried.append(
+            f"{len(real)} grasp cycle(s) in the {where} gripper channel"
+            + (f" (and {missed} closure(s) on nothing)" if missed else "")
+        )
+        if chosen is None and cycles:
+            chosen = (cycles, held)
+
+    held_cycles = [c for c, h in zip(*chosen, strict=True) if h] if chosen else []
+    if vlm_spans is not None:
+        given = [s for s in vlm_spans if s is not None]
+        if len(vlm_spans) == n_subtasks and len(given) == n_subtasks:
+            spans, evidence = vlm_spans_off_grasps(list(given), length, held_cycles)
+            return Assignment(spans, "vlm", "; ".join(notes) or None, evidence)
+        notes.append(f"VLM spans for {len(given)} of {n_subtasks} subtasks: not used")
+
+    events = _events(chosen, length, full, state_names, grip_idx, config)
+    if events:
+        groups, _ = align_events(kinds, events)
+        placed = place_boundaries(groups, length, config.boundary)
+        return Assignment(placed.spans, "aligned", "; ".join(notes) or None, placed.evidence)
     reason = ", ".join(tried) if tried else "gripper events disabled"
+    if full is None:
+        reason += ", no state to read motion from"
+    else:
+        reason += ", no contact in the motion"
     notes.append(f"proportional split: {reason} for {n_subtasks} subtasks")
-    return Assignment(tuple(proportional_spans(n_subtasks, length)), "proportional", "; ".join(notes))
+    return Assignment(
+        tuple(proportional_spans(n_subtasks, length)),
+        "proportional",
+        "; ".join(notes),
+        ("proportional",) * (n_subtasks - 1),
+    )
+
+
+def _events(
+    chosen: tuple[list[tuple[int, int]], list[bool]] | None,
+    length: int,
+    full: np.ndarray | None,
+    names: Sequence[str] | None,
+    grip_idx: int | None,
+    config: AssignmentConfig,
+) -> list[Event]:
+    """Grasp cycles (each with the missed closures just before it) and the contacts between them."""
+    events: list[Event] = []
+    misses: list[tuple[int, int]] = []
+    if chosen is not None:
+        pending: list[tuple[int, int]] = []
+        for (c, o), h in zip(*chosen, strict=True):
+            if h:
+                start = pending[0][0] if pending else c
+                events.append(Event("grasp", start, o, len(pending), (start, o)))
+                pending = []
+            else:
+                pending.append((c, o))
+        if pending and events:  # closures on nothing after the last grasp: part of it
+            last = events[-1]
+            end = pending[-1][1]
+            events[-1] = Event("grasp", last.start, end, last.misses + len(pending), (last.start, end))
+        elif pending:
+            misses = pending
+    exclude: list[int] = []
+    if full is not None and full.ndim == 2:
+        pair = mirrored_fingers(full)
+        exclude = list(pair) if pair else [full.shape[1] - 1 if grip_idx is None else grip_idx]
+    motion = transit_signal(full, names, exclude) if full is not None else None
+    if motion is None:
+        # No motion: closures on nothing are the only interactions there are (a press with a closed hand).
+        return events or [Event("contact", c, o) for c, o in misses]
+    transit, moving = motion
+    bounds = [(0, False)] + [(e.start, True) for e in events] + [(length, False)]
+    ends = [(0, False)] + [(e.end, True) for e in events]
+    contacts: list[list[Event]] = []
+    grown = list(events)  # each grasp with its approach and the lift after it
+    for i in range(len(events) + 1):
+        a, before = ends[i]
+        b, after = bounds[i + 1]
+        found, lift_end, approach_start = contact_events(
+            transit, (a, b), grasp_before=before, grasp_after=after, moving=moving
+        )
+        lo = found[0].start if found else b
+        hi = found[-1].end if found else a
+        if before and lift_end < lo:
+            g = grown[i - 1]
+            grown[i - 1] = Event(g.kind, g.start, max(g.end, lift_end), g.misses, g.core)
+        if after and approach_start > hi:
+            g = grown[i]
+            grown[i] = Event(g.kind, min(g.start, approach_start), g.end, g.misses, g.core)
+        contacts.append(found)
+    out: list[Event] = list(contacts[0])
+    for g, found in zip(grown, contacts[1:], strict=True):
+        out.append(g)
+        out.extend(found)
+    return out
 
 
 def to_subtasks(specs: Sequence[SubtaskSpec], assignment: Assignment) -> list[Subtask]:

@@ -116,7 +116,7 @@ def test_out_is_someone_elses_folder(tmp_path, small_dataset):
 def test_store_made_with_other_settings(tmp_path, small_dataset, reference_store):
     out = copy_store(reference_store, tmp_path / "store")
     code, output = annotate(
-        str(small_dataset), "--out", str(out), "--preset", "tiny", "--teacher-mode", "crop"
+        str(small_dataset), "--out", str(out), "--preset", "tiny", "--teacher-mode", "full"
     )
     failed(code, output, out, str(out / "manifest.json"), "teacher differs", "--overwrite")
     assert verify_code(out) == 0
@@ -280,7 +280,7 @@ def test_instruction_the_rules_cannot_parse_names_the_episode(tmp_path, small_da
     tasks.to_parquet(ds / "meta/tasks.parquet")
     out = tmp_path / "store"
     code, output = annotate(str(ds), "--out", str(out), "--preset", "tiny")
-    failed(code, output, out, "episode 2", "subtasks", expect_code=1)
+    failed(code, output, out, "episode 2", "subtasks", "--instruction", "--task-map", expect_code=2)
     assert verify_code(out) == 3
 
 

@@ -23,8 +23,13 @@ def test_json_output_is_exactly_the_documented_shape():
     assert r.exit_code == 0, r.output
     assert json.loads(r.stdout) == {
         "subtasks": [
-            {"text": "turn on the stove", "target": "stove", "destination": None},
-            {"text": "put the moka pot on the stove", "target": "moka pot", "destination": "stove"},
+            {"text": "turn on the stove", "target": "stove", "destination": None, "kind": "contact"},
+            {
+                "text": "put the moka pot on the stove",
+                "target": "moka pot",
+                "destination": "stove",
+                "kind": "grasp",
+            },
         ]
     }
 

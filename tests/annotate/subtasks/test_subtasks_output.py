@@ -66,7 +66,9 @@ def test_prompt_is_packaged_versioned_and_fills_the_instruction():
     msgs = p.messages("  open the drawer ")
     assert msgs[0]["role"] == "system" and "JSON only" in msgs[0]["content"]
     assert msgs[1]["content"].startswith("Instruction: open the drawer")
-    with pytest.raises(ValueError, match="unknown prompt 'nope'; packaged prompts: \\['decompose-v1'\\]"):
+    with pytest.raises(
+        ValueError, match="unknown prompt 'nope'; packaged prompts: \\['decompose-v1', 'vlm-decompose-v1'\\]"
+    ):
         load_prompt("nope")
 
 

@@ -7,9 +7,10 @@ from pathlib import Path
 
 import pytest
 
-from sam3d.annotate.subtasks.decompose import DecompositionError, RuleDecomposer
+from sam3d.annotate.subtasks.decompose import RuleDecomposer
 from sam3d.annotate.subtasks.phrases import is_direction, match_prep, singular
-from sam3d.annotate.subtasks.rules import RuleParseError, clean_phrase, decompose_rules
+from sam3d.annotate.subtasks.rules import NoTargetError, RuleParseError, clean_phrase, decompose_rules
+from sam3d.errors import exit_code_of
 
 DATA = Path(__file__).parent / "data"
 
@@ -148,8 +149,9 @@ def test_common_phrasing(instruction, expected):
 def test_unparseable_instructions_are_clear_errors(instruction):
     with pytest.raises(RuleParseError):
         decompose_rules(instruction)
-    with pytest.raises(DecompositionError, match="rules"):
+    with pytest.raises(NoTargetError, match="--instruction") as err:  # bad input: exit 2, the ways out
         RuleDecomposer().decompose(instruction)
+    assert exit_code_of(err.value) == 2
 
 
 def test_rules_are_deterministic_and_recorded_as_rules():

@@ -126,11 +126,24 @@ def test_fixture_episodes_through_the_session_fixture(synthetic_episodes):
             assert abs(sub.start_frame - start) <= 2
 
 
-def test_count_mismatch_falls_back_to_proportional_with_reason():
-    action = _square(60, [(10, 20), (30, 40), (45, 55)], -1.0, 1.0)  # 3 grasps
+def test_count_mismatch_is_aligned_and_keeps_each_grasp_whole():
+    """Three grasp cycles for two subtasks (a regrasp): no proportional split any more; every cycle's frames
+    stay on one subtask, and the boundary lies between a release and the next grasp."""
+    cycles = [(10, 20), (30, 40), (45, 55)]
+    action = _square(60, cycles, -1.0, 1.0)
     a = assign_frames(2, 60, action=action, config=AssignmentConfig(gripper="action"))
-    assert a.method == "proportional" and a.spans == ((0, 29), (30, 59))
-    assert "3 grasp cycle(s) in the action gripper channel" in a.note and "2 subtasks" in a.note
+    assert a.method == "aligned" and a.evidence == ("grasp",)
+    b = a.spans[1][0]
+    assert b in (25, 43)  # half way from release 20 to grasp 30, or from release 40 to grasp 45
+    assert all(not (c < b < o) for c, o in cycles)
+
+
+def test_a_contact_subtask_gets_no_grasp_without_motion():
+    """kinds alone: one grasp and a contact subtask after it; no state to see the push in, so the contact
+    shares the travel after the release (never the held frames)."""
+    action = _square(60, [(10, 25)], -1.0, 1.0)
+    a = assign_frames(2, 60, action=action, kinds=["grasp", "contact"])
+    assert a.method == "aligned" and a.spans[0][1] >= 25 and a.evidence == ("release",)
 
 
 def test_auto_tries_state_when_action_does_not_fit():
@@ -145,6 +158,7 @@ def test_no_gripper_data_is_proportional_and_recorded():
     a = assign_frames(3, 10)
     assert a.method == "proportional" and a.spans == ((0, 2), (3, 6), (7, 9))
     assert "no action" in a.note and "no state" in a.note
+    assert a.evidence == ("proportional", "proportional")
     a = assign_frames(2, 10, action=np.ones(12))
     assert "action has 12 frames, episode 10" in a.note
 
@@ -248,10 +262,11 @@ def test_step_over_the_pipeline_work_item_counts_llm_answers():
     assert step.run(work(1, "open the drawer")).calls == {"llm": 0}  # memoised
     assert step.run(work(2, "close the drawer")).calls == {"llm": 0}  # answered from the disk cache
     assert step.load(step.dump(first.value)) == first.value
-    # What stores and step caches recorded before the pipeline's step and the stage's were one class.
+    # The stage's version moved to 2 with subtask kinds and the aligned assignment: step caches written
+    # before it are not reused.
     rec = step.record()
-    assert (rec.name, rec.version, rec.model_ids, rec.weight_hashes) == ("subtasks", "1+1", ["rules"], {})
-    assert rec.config == step.config() and step_key(step).startswith("subtasks-v1+1-")
+    assert (rec.name, rec.version, rec.model_ids, rec.weight_hashes) == ("subtasks", "1+2", ["rules"], {})
+    assert rec.config == step.config() and step_key(step).startswith("subtasks-v1+2-")
 
 
 def test_gripper_channel_of_a_channel_or_an_array():
