@@ -102,7 +102,6 @@ def real(batch: int, device: str = "cuda", smoke: bool = False) -> None:
     Grounding DINO at 320x480, SAM2 at 512 px, 4 video frames; its figures are not the real ones."""
     import torch
     from transformers import (
-        GroundingDinoConfig,
         GroundingDinoForObjectDetection,
         Sam2Config,
         Sam2Model,
@@ -110,6 +109,8 @@ def real(batch: int, device: str = "cuda", smoke: bool = False) -> None:
         Sam2VideoModel,
     )
     from transformers.models.sam2_video.modeling_sam2_video import Sam2VideoInferenceSession
+
+    from sam3d.annotate.grounding.tiny import real_size_configs
 
     if device.startswith("cuda") and not torch.cuda.is_available():
         sys.exit("--real needs a CUDA GPU (or --device cpu --smoke to check the script)")
@@ -133,19 +134,9 @@ def real(batch: int, device: str = "cuda", smoke: bool = False) -> None:
         stack = torch.autocast(device.split(":")[0], dtype=dt)
         return stack
 
-    # Grounding DINO base: Swin-B (window 12) + BERT-base, at the processor's 800 x 1333 input.
-    gd_cfg = GroundingDinoConfig(
-        backbone_config=dict(
-            model_type="swin",
-            embed_dim=128,
-            depths=[2, 2, 18, 2],
-            num_heads=[4, 8, 16, 32],
-            window_size=12,
-            image_size=384,
-            out_indices=[2, 3, 4],
-            out_features=["stage2", "stage3", "stage4"],
-        ),
-    )
+    # Grounding DINO base: Swin-B (window 12) + BERT-base, at the processor's 800 x 1333 input; SAM2.1
+    # hiera-large (the configs `benchmarks/annotate.py --real` runs through the step's wrappers).
+    gd_cfg, vision = real_size_configs(sam_px)
     gd = GroundingDinoForObjectDetection(gd_cfg).to(device, dt).eval()
     pixel = torch.randn(batch, 3, *gd_hw, device=device, dtype=dt)
     ids = torch.randint(1000, 2000, (batch, 8), device=device)
@@ -170,23 +161,6 @@ def real(batch: int, device: str = "cuda", smoke: bool = False) -> None:
     if device.startswith("cuda"):
         torch.cuda.empty_cache()
 
-    # SAM2.1 hiera-large.
-    vision = dict(
-        backbone_config=dict(
-            model_type="sam2_hiera_det_model",
-            hidden_size=144,
-            num_attention_heads=2,
-            image_size=[sam_px, sam_px],
-            blocks_per_stage=[2, 6, 36, 4],
-            embed_dim_per_stage=[144, 288, 576, 1152],
-            num_attention_heads_per_stage=[2, 4, 8, 16],
-            window_size_per_stage=[8, 4, 16, 8],
-            global_attention_blocks=[23, 33, 43],
-            window_positional_embedding_background_size=[7, 7],
-        ),
-        backbone_channel_list=[1152, 576, 288, 144],
-        backbone_feature_sizes=[[sam_px // 4] * 2, [sam_px // 8] * 2, [sam_px // 16] * 2],
-    )
     prompt = dict(image_size=sam_px)
     img = Sam2Model(Sam2Config(vision_config=vision, prompt_encoder_config=prompt)).to(device, dt).eval()
     pixel = torch.randn(batch, 3, sam_px, sam_px, device=device, dtype=dt)

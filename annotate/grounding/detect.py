@@ -22,6 +22,7 @@ from sam3d.annotate.grounding.models import (
     open_checkpoint,
     quiet_transformers,
 )
+from sam3d.annotate.grounding.tensors import frames_to_device
 
 DEFAULT_DETECTOR = "IDEA-Research/grounding-dino-base"
 
@@ -74,37 +75,63 @@ class GroundingDinoDetector:
         prompt = grounding_prompt(phrase)
         out: list[list[Detection]] = []
         for start in range(0, len(images), self.batch_size):
-            chunk = [np.asarray(im) for im in images[start : start + self.batch_size]]
+            chunk = images[start : start + self.batch_size]
             t0 = time.perf_counter()
-            inputs = self.processor(images=chunk, text=[prompt] * len(chunk), return_tensors="pt")
+            # One uint8 copy per batch; the processor resizes, normalises and pads on the model's device.
+            pixels = frames_to_device(chunk, self.device)
+            inputs = self.processor(
+                images=pixels,
+                text=[prompt] * len(chunk),
+                return_tensors="pt",
+                device=self.device,
+                input_data_format="channels_first",
+            )
             inputs = {k: v.to(self.device) for k, v in inputs.items()}
             inputs["pixel_values"] = inputs["pixel_values"].to(self.dtype or torch.float32)
             with inference_context(self.device, self.dtype):
                 outputs = self.model(**inputs)
-            probs = torch.sigmoid(outputs.logits.float()).cpu()  # N Q T
-            boxes = outputs.pred_boxes.float().cpu()  # N Q 4, (cx, cy, w, h) relative to the image
-            positions = torch.from_numpy(self._phrase_positions(inputs["input_ids"][0].cpu()))
-            for i, img in enumerate(chunk):
-                h, w = img.shape[:2]
-                scores = probs[i].max(dim=-1).values
-                text_hit = (
-                    (probs[i][:, positions] > text_threshold).any(dim=-1)
-                    if positions.numel()
-                    else torch.zeros_like(scores, dtype=torch.bool)
-                )
-                keep = (scores > box_threshold) & text_hit
-                cx, cy, bw, bh = boxes[i][keep].unbind(-1)
-                xyxy = torch.stack([cx - bw / 2, cy - bh / 2, cx + bw / 2, cy + bh / 2], dim=-1)
-                xyxy = xyxy * torch.tensor([w, h, w, h], dtype=xyxy.dtype)
-                xyxy[:, 0::2] = xyxy[:, 0::2].clamp(0, w)
-                xyxy[:, 1::2] = xyxy[:, 1::2].clamp(0, h)
-                dets = [
-                    Detection(box=tuple(float(v) for v in b), score=float(s), label=phrase)
-                    for b, s in zip(xyxy.tolist(), scores[keep].tolist(), strict=True)
-                    if b[2] > b[0] and b[3] > b[1]
-                ]
-                out.append(sorted(dets, key=lambda d: (-d.score, d.box)))
+            hits = self._select(outputs, inputs["input_ids"][0], pixels, box_threshold, text_threshold)
+            out.extend(
+                [sorted(d, key=lambda d: (-d.score, d.box)) for d in self._as_detections(hits, phrase)]
+            )
             self.stats.add(len(chunk), time.perf_counter() - t0)
+        return out
+
+    def _select(self, outputs, input_ids, pixels, box_threshold: float, text_threshold: float):
+        """The whole batch at once, on the device: (kept xyxy pixel boxes `K 4`, their scores `K`, hits per
+        frame `N`). Only these cross to the host."""
+        import torch
+
+        probs = torch.sigmoid(outputs.logits.float())  # N Q T
+        boxes = outputs.pred_boxes.float()  # N Q 4, (cx, cy, w, h) relative to the image
+        positions = torch.from_numpy(self._phrase_positions(input_ids.cpu())).to(probs.device)
+        scores = probs.max(dim=-1).values  # N Q
+        if positions.numel():
+            text_hit = (probs[:, :, positions] > text_threshold).any(dim=-1)
+        else:
+            text_hit = torch.zeros_like(scores, dtype=torch.bool)
+        cx, cy, bw, bh = boxes.unbind(-1)
+        xyxy = torch.stack([cx - bw / 2, cy - bh / 2, cx + bw / 2, cy + bh / 2], dim=-1)
+        hw = torch.tensor([p.shape[-2:] for p in pixels], dtype=xyxy.dtype, device=xyxy.device)  # N 2
+        whwh = hw[:, [1, 0, 1, 0]][:, None, :]  # N 1 4
+        xyxy = torch.minimum(torch.clamp(xyxy * whwh, min=0), whwh)
+        keep = (scores > box_threshold) & text_hit
+        keep &= (xyxy[..., 2] > xyxy[..., 0]) & (xyxy[..., 3] > xyxy[..., 1])
+        return xyxy[keep], scores[keep], keep.sum(dim=1)
+
+    @staticmethod
+    def _as_detections(hits, phrase: str) -> list[list[Detection]]:
+        boxes, scores, per_frame = hits
+        boxes, scores, per_frame = boxes.tolist(), scores.tolist(), per_frame.tolist()
+        out, i = [], 0
+        for n in per_frame:
+            out.append(
+                [
+                    Detection(box=tuple(float(v) for v in b), score=float(s), label=phrase)
+                    for b, s in zip(boxes[i : i + n], scores[i : i + n], strict=True)
+                ]
+            )
+            i += n
         return out
 
 

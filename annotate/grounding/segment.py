@@ -24,6 +24,7 @@ from sam3d.annotate.grounding.models import (
     open_checkpoint,
     quiet_transformers,
 )
+from sam3d.annotate.grounding.tensors import frames_to_device, mask_stats
 
 DEFAULT_SEGMENTER = "facebook/sam2.1-hiera-large"
 
@@ -47,6 +48,26 @@ class SeedMask:
     object_logit: float
 
 
+def upsample_masks(low_res, sizes: Sequence[tuple[int, int]], threshold: float = 0.0):
+    """SAM2's low-resolution mask logits `N 1 h w` -> `N H W` bool masks at each frame's size (`sizes`),
+    as `Sam2ImageProcessor.post_process_masks` makes them (bilinear, align_corners=False, > threshold),
+    one interpolation per frame size, on the logits' device."""
+    import torch
+    import torch.nn.functional as F
+
+    low_res = low_res.float()
+    out: list[Any] = [None] * len(sizes)
+    by_size: dict[tuple[int, int], list[int]] = {}
+    for i, hw in enumerate(sizes):
+        by_size.setdefault((int(hw[0]), int(hw[1])), []).append(i)
+    for hw, idx in by_size.items():
+        sel = low_res[idx] if len(idx) < len(sizes) else low_res
+        up = F.interpolate(sel, hw, mode="bilinear", align_corners=False)[:, 0] > threshold
+        for j, i in enumerate(idx):
+            out[i] = up[j]
+    return torch.stack(out) if len(by_size) == 1 else out
+
+
 @dataclass
 class Sam2Segmenter:
     """Both SAM2.1 models and their processors, loaded once from one checkpoint (`load_segmenter`)."""
@@ -66,17 +87,34 @@ class Sam2Segmenter:
     def box_masks(
         self, images: Sequence[np.ndarray], boxes: Sequence[Box], mask_threshold: float = 0.0
     ) -> list[SeedMask]:
-        """One box per image (`H W 3` uint8 RGB) -> one mask per image, batched."""
+        """One box per image (`H W 3` uint8 RGB) -> one mask per image, batched (host numpy masks; the
+        grounding step keeps them on the device through `box_masks_on_device`)."""
+        return [
+            SeedMask(mask=m.cpu().numpy(), iou_score=i, object_logit=o)
+            for m, i, o in self.box_masks_on_device(images, boxes, mask_threshold)
+        ]
+
+    def box_masks_on_device(
+        self, images: Sequence[np.ndarray], boxes: Sequence[Box], mask_threshold: float = 0.0
+    ) -> list[tuple[Any, float, float]]:
+        """`box_masks` with each mask left on the model's device: (`H W` bool tensor, IoU, object logit)."""
         import torch
 
         if len(images) != len(boxes):
             raise ValueError(f"{len(images)} images but {len(boxes)} boxes")
-        out: list[SeedMask] = []
+        out: list[tuple[Any, float, float]] = []
         for start in range(0, len(images), self.batch_size):
-            chunk = [np.asarray(im) for im in images[start : start + self.batch_size]]
+            chunk = images[start : start + self.batch_size]
             chunk_boxes = [[list(map(float, b))] for b in boxes[start : start + self.batch_size]]
             t0 = time.perf_counter()
-            inputs = self.image_processor(images=chunk, input_boxes=chunk_boxes, return_tensors="pt")
+            pixels = frames_to_device(chunk, self.device)  # one uint8 copy; resized to 1024 px there
+            inputs = self.image_processor(
+                images=pixels,
+                input_boxes=chunk_boxes,
+                return_tensors="pt",
+                device=self.device,
+                input_data_format="channels_first",
+            )
             pixel_values = inputs["pixel_values"].to(self.device, self.dtype or torch.float32)
             with inference_context(self.device, self.dtype):
                 res = self.image_model(
@@ -84,17 +122,13 @@ class Sam2Segmenter:
                     input_boxes=inputs["input_boxes"].to(self.device),
                     multimask_output=False,
                 )
-            masks = self.image_processor.post_process_masks(
-                list(res.pred_masks.float().cpu()), inputs["original_sizes"], mask_threshold=mask_threshold
+            sizes = [tuple(p.shape[-2:]) for p in pixels]
+            masks = upsample_masks(res.pred_masks[:, 0, :1], sizes, mask_threshold)  # N H W bool
+            scores = torch.stack(
+                [res.iou_scores.flatten(1)[:, 0], res.object_score_logits.flatten(1)[:, 0]], dim=1
             )
-            for i in range(len(chunk)):
-                out.append(
-                    SeedMask(
-                        mask=masks[i][0, 0].numpy().astype(bool),
-                        iou_score=float(res.iou_scores[i].flatten()[0]),
-                        object_logit=float(res.object_score_logits[i].flatten()[0]),
-                    )
-                )
+            for m, (iou, logit) in zip(masks, scores.float().tolist(), strict=True):
+                out.append((m, float(iou), float(logit)))
             self.image_stats.add(len(chunk), time.perf_counter() - t0)
         return out
 
@@ -132,7 +166,7 @@ class Sam2Track:
                 return n
 
             def get_frame(self, frame_idx: int):
-                return track._pixels([frame_idx])[0].to(self.inference_device)
+                return track._pixels([frame_idx])[0]
 
         self.session = _Session(
             video=None,
@@ -152,12 +186,15 @@ class Sam2Track:
         self._pos = {t: i for i, t in enumerate(self._order)}
 
     def _pixels(self, local: Sequence[int]):
+        """Local frames -> SAM2's `T 3 1024 1024` input on the model's device (one uint8 copy, resized there)."""
         import torch
 
         lo, hi = min(local), max(local) + 1
         block = np.asarray(self.frames[self.start + lo : self.start + hi])
-        video = [block[t - lo] for t in local]
-        proc = self.seg.video_processor.video_processor(videos=[video], return_tensors="pt")
+        video = torch.stack(frames_to_device([block[t - lo] for t in local], self.seg.device))
+        proc = self.seg.video_processor.video_processor(
+            videos=[video], return_tensors="pt", device=self.seg.device, input_data_format="channels_first"
+        )
         return proc["pixel_values_videos"][0].to(self.seg.dtype or torch.float32)
 
     def _ensure_features(self, t: int) -> None:
@@ -184,13 +221,8 @@ class Sam2Track:
             )
         self.seg.video_stats.seconds += time.perf_counter() - t0
 
-    def _mask(self, pred_masks, threshold: float = 0.0) -> np.ndarray:
-        masks = self.seg.video_processor.post_process_masks(
-            [pred_masks.float().cpu()], original_sizes=[[self.height, self.width]], mask_threshold=threshold
-        )
-        return masks[0][0, 0].numpy().astype(bool)
-
-    def seed(self, t: int, mask: np.ndarray) -> None:
+    def seed(self, t: int, mask) -> None:
+        """`mask`: `H W` bool, a numpy array or a tensor (kept on its device)."""
 
         s = self.session
         idx = s.obj_id_to_idx(self.OBJ_ID)
@@ -202,7 +234,7 @@ class Sam2Track:
         self._ensure_features(t)
         t0 = time.perf_counter()
         self.seg.video_processor.add_inputs_to_inference_session(
-            s, frame_idx=t, obj_ids=self.OBJ_ID, input_masks=np.asarray(mask, dtype=bool)
+            s, frame_idx=t, obj_ids=self.OBJ_ID, input_masks=_as_bool(mask)
         )
         with inference_context(self.seg.device, self.seg.dtype):
             self.seg.video_model(inference_session=s, frame_idx=t)
@@ -210,15 +242,37 @@ class Sam2Track:
 
     def step(self, t: int, reverse: bool = False) -> tuple[np.ndarray, float]:
         """Track local frame t -> (`H W` bool mask, object-score logit; < 0 means SAM2 sees no object)."""
+        out = self.step_on_device(t, reverse)
+        return out.mask.cpu().numpy(), out.logit
 
+    def step_on_device(self, t: int, reverse: bool = False) -> TrackedMask:
+        """`step` with the mask left on the model's device and its area and box computed there: one small
+        transfer per frame (what the tracker's decisions need), not the mask."""
         self._ensure_features(t)
         t0 = time.perf_counter()
         with inference_context(self.seg.device, self.seg.dtype):
             out = self.seg.video_model(inference_session=self.session, frame_idx=t, reverse=reverse)
-        mask = self._mask(out.pred_masks)
-        logit = float(out.object_score_logits.flatten()[0])
+        mask = upsample_masks(out.pred_masks[:1, :1], [(self.height, self.width)])[0]
+        area, box, logit = mask_stats(mask[None], extra=out.object_score_logits.flatten()[:1])[0]
         self.seg.video_stats.add(1, time.perf_counter() - t0)
-        return mask, logit
+        return TrackedMask(mask, area, box, logit)
+
+
+def _as_bool(mask):
+    import torch
+
+    return mask if isinstance(mask, torch.Tensor) else torch.from_numpy(np.asarray(mask, dtype=bool))
+
+
+@dataclass(frozen=True)
+class TrackedMask:
+    """One tracked frame: the `H W` bool mask on the model's device, its area, tight box and SAM2's
+    object-score logit (host numbers)."""
+
+    mask: Any
+    area: int
+    box: Box | None
+    logit: float
 
 
 def load_segmenter(

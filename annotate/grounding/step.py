@@ -15,6 +15,7 @@ import numpy as np
 from sam3d.annotate.grounding.detect import Detector
 from sam3d.annotate.grounding.instances import Box, normalize_phrase
 from sam3d.annotate.grounding.segment import FrameSource, Sam2Segmenter
+from sam3d.annotate.grounding.tensors import rle_encode_batch
 from sam3d.annotate.grounding.track import GroundingConfig, Source, SpanTracker
 from sam3d.annotate.pipeline.step import EpisodeWork, StepOutput, step_record
 from sam3d.schemas import codec, grid
@@ -283,9 +284,10 @@ class GroundingStep:
             ).run()
             # Where this subtask left its object: what a later subtask with the same phrase skips.
             placed.append(next((f.box for f in reversed(span) if f.mask is not None), None))
-            for t, f in enumerate(span, start=sub.start_frame):
+            for t, f, rle, tokens in zip(
+                range(sub.start_frame, sub.end_frame + 1), span, *self._encode(span, (h, w)), strict=True
+            ):
                 has = f.mask is not None
-                # Encoded at once: an episode's full-resolution masks are never all held.
                 out.append(
                     FrameResult(
                         episode_index=episode.episode_index,
@@ -298,10 +300,31 @@ class GroundingStep:
                         score=f.score if has else None,
                         mask_height=int(h),
                         mask_width=int(w),
-                        mask_rle=codec.rle_encode(f.mask) if has else [],
-                        token_mask=self._token_mask(f.mask),
+                        mask_rle=rle,
+                        token_mask=tokens,
                         source=f.source,
                         reason=f.reason,
                     )
                 )
         return out
+
+    ENCODE_BATCH: ClassVar[int] = 32  # masks RLE-encoded per device pass
+
+    def _encode(self, span: Sequence[Any], shape: tuple[int, int]) -> tuple[list, list]:
+        """A span's masks (`H W` bool tensors on the segmenter's device, None: no target) -> their RLE
+        (`codec.rle_encode`), computed on the device in batches so only the run lengths cross to the host,
+        and their token masks (`schemas.grid.token_mask`, from the host mask: the CPU tensor itself, or
+        the RLE decoded, as `load` remakes them from a cached step)."""
+        import torch
+
+        rles: list[list[int]] = [[] for _ in span]
+        tokens = [self._token_mask(None) for _ in span]
+        idx = [i for i, f in enumerate(span) if f.mask is not None]
+        for start in range(0, len(idx), self.ENCODE_BATCH):
+            part = idx[start : start + self.ENCODE_BATCH]
+            masks = torch.stack([span[i].mask for i in part])
+            for i, rle, mask in zip(part, rle_encode_batch(masks), masks, strict=True):
+                rles[i] = rle
+                host = mask.numpy() if mask.device.type == "cpu" else codec.rle_decode(rle, shape)
+                tokens[i] = self._token_mask(host)
+        return rles, tokens

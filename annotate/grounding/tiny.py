@@ -213,3 +213,99 @@ def build_tiny(root: str | os.PathLike, seed: int = 0, overwrite: bool = False) 
                 pass
         builder(folder, seed)
     return out
+
+
+# ---------------------------------------------------------------------------------------------------
+# Real-size architectures with random weights, for the benchmarks: speed does not depend on the values.
+
+
+def real_size_configs(sam_px: int = 1024):
+    """(Grounding DINO base config: Swin-B window 12 + BERT-base; SAM2.1 hiera-large vision config dict)."""
+    from transformers import GroundingDinoConfig
+
+    gd = GroundingDinoConfig(
+        backbone_config=dict(
+            model_type="swin",
+            embed_dim=128,
+            depths=[2, 2, 18, 2],
+            num_heads=[4, 8, 16, 32],
+            window_size=12,
+            image_size=384,
+            out_indices=[2, 3, 4],
+            out_features=["stage2", "stage3", "stage4"],
+        ),
+    )
+    vision = dict(
+        backbone_config=dict(
+            model_type="sam2_hiera_det_model",
+            hidden_size=144,
+            num_attention_heads=2,
+            image_size=[sam_px, sam_px],
+            blocks_per_stage=[2, 6, 36, 4],
+            embed_dim_per_stage=[144, 288, 576, 1152],
+            num_attention_heads_per_stage=[2, 4, 8, 16],
+            window_size_per_stage=[8, 4, 16, 8],
+            global_attention_blocks=[23, 33, 43],
+            window_positional_embedding_background_size=[7, 7],
+        ),
+        backbone_channel_list=[1152, 576, 288, 144],
+        backbone_feature_sizes=[[sam_px // 4] * 2, [sam_px // 8] * 2, [sam_px // 16] * 2],
+    )
+    return gd, vision
+
+
+def real_size_models(device: str, dtype, batch_size: int = 16):
+    """Grounding DINO base and SAM2.1 hiera-large, random weights, with their processors at the real input
+    sizes (800 x 1333 for the detector, 1024 px for SAM2) -> (`GroundingDinoDetector`, `Sam2Segmenter`),
+    the wrappers the grounding step runs. The tokenizer is the tiny preset's (ids only feed embeddings)."""
+    import torch
+    from transformers import (
+        BertTokenizer,
+        GroundingDinoForObjectDetection,
+        GroundingDinoImageProcessor,
+        GroundingDinoProcessor,
+        Sam2Config,
+        Sam2ImageProcessor,
+        Sam2Model,
+        Sam2Processor,
+        Sam2VideoConfig,
+        Sam2VideoModel,
+        Sam2VideoProcessor,
+    )
+    from transformers.models.sam2_video.video_processing_sam2_video import Sam2VideoVideoProcessor
+
+    from sam3d.annotate.grounding.detect import GroundingDinoDetector
+    from sam3d.annotate.grounding.segment import Sam2Segmenter
+
+    gd_cfg, vision = real_size_configs()
+    dt = None if dtype in (None, torch.float32) else dtype
+    with torch.random.fork_rng():
+        torch.manual_seed(0)
+        gd = GroundingDinoForObjectDetection(gd_cfg).to(device, dtype or torch.float32).eval()
+        img = Sam2Model(Sam2Config(vision_config=vision)).to(device, dtype or torch.float32).eval()
+        vid = Sam2VideoModel(Sam2VideoConfig(vision_config=vision)).to(device, dtype or torch.float32).eval()
+    detector = GroundingDinoDetector(
+        model=gd,
+        processor=GroundingDinoProcessor(
+            image_processor=GroundingDinoImageProcessor(), tokenizer=BertTokenizer(vocab=_tiny_vocab())
+        ),
+        model_id="random/grounding-dino-base-config",
+        weights_sha256="",
+        device=device,
+        dtype=dt,
+        batch_size=batch_size,
+    )
+    segmenter = Sam2Segmenter(
+        image_model=img,
+        image_processor=Sam2Processor(image_processor=Sam2ImageProcessor()),
+        video_model=vid,
+        video_processor=Sam2VideoProcessor(
+            image_processor=Sam2ImageProcessor(), video_processor=Sam2VideoVideoProcessor()
+        ),
+        model_id="random/sam2.1-hiera-large-config",
+        weights_sha256="",
+        device=device,
+        dtype=dt,
+        batch_size=batch_size,
+    )
+    return detector, segmenter

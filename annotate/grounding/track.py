@@ -33,8 +33,9 @@ from typing import Any, Literal
 import numpy as np
 
 from sam3d.annotate.grounding.detect import Detector
-from sam3d.annotate.grounding.instances import Box, Detection, best_match, mask_box, rank_instances
-from sam3d.annotate.grounding.segment import FrameSource, Sam2Segmenter, Sam2Track
+from sam3d.annotate.grounding.instances import Box, Detection, best_match, rank_instances
+from sam3d.annotate.grounding.segment import FrameSource, Sam2Segmenter, Sam2Track, TrackedMask
+from sam3d.annotate.grounding.tensors import mask_stats
 from sam3d.schemas.manifest import StudentGrid, TokenMaskRule
 
 
@@ -76,11 +77,20 @@ Source = Literal["detection", "track", "none"]
 
 @dataclass
 class TrackedFrame:
-    mask: np.ndarray | None
+    """One frame of a span. `mask`: `H W` bool tensor on the segmenter's device (None: no target)."""
+
+    mask: Any
     box: Box | None
     score: float | None
     source: Source
     reason: str | None = None
+    area: int = 0
+
+
+@dataclass(frozen=True)
+class Seed:
+    mask: Any  # H W bool tensor on the segmenter's device
+    area: int
 
 
 class SpanTracker:
@@ -101,7 +111,7 @@ class SpanTracker:
         self.frames, self.start, self.n = frames, start, stop - start
         self.phrase, self.placed = phrase, placed
         self.budget = self.cfg.loss_redetect_budget
-        self._seed_cache: dict[tuple[int, Box], np.ndarray | None] = {}
+        self._seed_cache: dict[tuple[int, Box], Seed | None] = {}
 
     def _image(self, t: int) -> np.ndarray:
         return np.asarray(self.frames[self.start + t : self.start + t + 1])[0]
@@ -115,24 +125,23 @@ class SpanTracker:
         )
         return [rank_instances(h, self.placed, self.cfg.placed_iou) for h in hits]
 
-    def _seed_mask(self, t: int, det: Detection) -> np.ndarray | None:
+    def _seed_mask(self, t: int, det: Detection) -> Seed | None:
         key = (t, det.box)
         if key not in self._seed_cache:
-            res = self.segmenter.box_masks(
+            mask, _, _ = self.segmenter.box_masks_on_device(
                 [self._image(t)], [det.box], mask_threshold=self.cfg.mask_threshold
             )[0]
-            area = int(res.mask.sum())
-            ok = self.cfg.min_mask_pixels <= area <= self.cfg.max_area_fraction * res.mask.size
-            self._seed_cache[key] = res.mask if ok else None
+            area = mask_stats(mask[None])[0][0]
+            ok = self.cfg.min_mask_pixels <= area <= self.cfg.max_area_fraction * mask.numel()
+            self._seed_cache[key] = Seed(mask, area) if ok else None
         return self._seed_cache[key]
 
-    def _lost(self, mask: np.ndarray, logit: float, ref_area: int) -> bool:
-        area = int(mask.sum())
+    def _lost(self, m: TrackedMask, ref_area: int) -> bool:
         return (
-            logit < self.cfg.lost_score
-            or area < self.cfg.min_mask_pixels
-            or area < self.cfg.min_area_ratio * ref_area
-            or area > self.cfg.max_area_fraction * mask.size
+            m.logit < self.cfg.lost_score
+            or m.area < self.cfg.min_mask_pixels
+            or m.area < self.cfg.min_area_ratio * ref_area
+            or m.area > self.cfg.max_area_fraction * m.mask.numel()
         )
 
     def run(self) -> list[TrackedFrame]:
@@ -147,19 +156,19 @@ class SpanTracker:
             reason = "bad_seed" if any(hits.values()) else "not_detected"
             return [TrackedFrame(None, None, None, "none", reason) for _ in range(self.n)]
 
-        det, mask = seed
+        det, first = seed
         out: list[TrackedFrame | None] = [None] * self.n
         track = self.segmenter.open_track(self.frames, self.start, self.start + self.n)
         track.plan([seed_t, *range(seed_t + 1, self.n), *range(seed_t - 1, -1, -1)])
-        track.seed(seed_t, mask)
-        out[seed_t] = TrackedFrame(mask, det.box, det.score, "detection")
+        track.seed(seed_t, first.mask)
+        out[seed_t] = TrackedFrame(first.mask, det.box, det.score, "detection", area=first.area)
         # Forwards to the subtask's end, then backwards from the seed to its start.
         for reverse, span in ((False, range(seed_t + 1, self.n)), (True, range(seed_t - 1, -1, -1))):
-            ref_area, in_lost_run = int(mask.sum()), False
+            ref_area, in_lost_run = first.area, False
             for t in span:
                 frame = self._track_frame(track, t, reverse, hits.get(t), ref_area, in_lost_run)
                 if frame.source == "detection":
-                    ref_area = int(frame.mask.sum())
+                    ref_area = frame.area
                 in_lost_run = frame.source == "none"
                 out[t] = frame
         return out  # type: ignore[return-value]
@@ -173,18 +182,18 @@ class SpanTracker:
         ref_area: int,
         in_lost_run: bool,
     ) -> TrackedFrame:
-        mask, logit = track.step(t, reverse=reverse)
-        lost = self._lost(mask, logit, ref_area)
+        m = track.step_on_device(t, reverse=reverse)
+        lost = self._lost(m, ref_area)
         hits = keyframe_hits
         if hits is None and lost and not in_lost_run and self.budget > 0:
             self.budget -= 1
             hits = self._detect([t])[0]
         if hits:
-            tracked_box = None if lost else mask_box(mask)
+            tracked_box = None if lost else m.box
             confirmed = tracked_box is not None and best_match(hits, tracked_box)[1] >= self.cfg.match_iou
             if not confirmed and (seed := self._seed_mask(t, hits[0])) is not None:
-                track.seed(t, seed)
-                return TrackedFrame(seed, hits[0].box, hits[0].score, "detection")
+                track.seed(t, seed.mask)
+                return TrackedFrame(seed.mask, hits[0].box, hits[0].score, "detection", area=seed.area)
         if lost:
             return TrackedFrame(None, None, None, "none", "lost")
-        return TrackedFrame(mask, mask_box(mask), 1.0 / (1.0 + math.exp(-logit)), "track")
+        return TrackedFrame(m.mask, m.box, 1.0 / (1.0 + math.exp(-m.logit)), "track", area=m.area)

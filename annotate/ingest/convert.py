@@ -1,6 +1,8 @@
-"""`sam3d ingest convert`: any source -> a LeRobot v3 dataset, written by lerobot's own writer (videos
-encoded while frames stream in, per-episode stats computed by lerobot). `annotate` calls `run()` the same
-way for bag and MCAP inputs, so stage two only ever reads LeRobot v3.
+"""`sam3d ingest convert`: any source -> a LeRobot v3 dataset, written by lerobot's own writer (parquet,
+metadata, per-episode and dataset stats, chunked video files) with the frames going from the source's
+decoder straight into one PyAV encoder thread per camera (`encode.FrameEncoder`: no PNG round trip, no
+dropped frame). `annotate` calls `run()` the same way for bag and MCAP inputs, so stage two only ever reads
+LeRobot v3.
 
 The dataset is built under a temporary name beside `out` and renamed into place only when complete, so a
 failed or interrupted conversion leaves nothing half-written. Beside lerobot's files, `meta/sam3d_ingest.json`
@@ -22,6 +24,7 @@ import numpy as np
 
 from sam3d.annotate.ingest import open_source
 from sam3d.annotate.ingest.base import Episode, IngestError
+from sam3d.annotate.ingest.encode import FrameEncoder
 from sam3d.schemas.fileio import atomic_write_json, replace_dir
 
 REPORT_NAME = "sam3d_ingest.json"
@@ -105,15 +108,39 @@ def run(
     on_episode: Callable[[Episode], None] | None = None,
 ) -> ConvertReport:
     """Convert `config.src` into a LeRobot v3 dataset at `config.out`."""
-    with quiet_encoders():
+    with quiet_encoders(), skip_empty_embed():
         return _run(config, on_frame, on_episode)
+
+
+@contextlib.contextmanager
+def skip_empty_embed():
+    """While converting, lerobot's writer skips `embed_images` for episodes with no image column.
+
+    The writer passes every episode's rows through `embed_images`, a per-row `datasets.map` that inlines
+    the bytes of `datasets.Image` columns before the parquet write. A dataset whose cameras are all videos
+    has no such column, so the map returns the rows it was given, at about 1.5 ms a row: more than
+    decoding and encoding a 160x120 frame. The wrapper calls lerobot's function whenever a column needs
+    embedding, and is removed afterwards (unless something else replaced it meanwhile)."""
+    from datasets.features.features import require_storage_embed
+    from lerobot.datasets import dataset_writer
+
+    original = dataset_writer.embed_images
+
+    def embed_images(dataset):
+        if any(require_storage_embed(f) for f in dataset.features.values()):
+            return original(dataset)
+        return dataset
+
+    dataset_writer.embed_images = embed_images
+    try:
+        yield
+    finally:
+        if dataset_writer.embed_images is embed_images:
+            dataset_writer.embed_images = original
 
 
 def _run(config: ConvertConfig, on_frame, on_episode) -> ConvertReport:
     os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1 prints its banner per episode otherwise
-    from lerobot.configs.video import RGBEncoderConfig
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
     out = Path(config.out)
     if out.exists() and not config.overwrite:
         raise IngestError("output exists (pass --overwrite to replace it)", file=out)
@@ -143,26 +170,27 @@ def _run(config: ConvertConfig, on_frame, on_episode) -> ConvertReport:
                     raise IngestError(
                         f"LeRobot needs an integer fps, the source runs at {fps}", file=source.origin
                     )
-                extra = {"crf": config.crf} if config.crf is not None else {}
-                if config.pix_fmt is not None:
-                    extra["pix_fmt"] = config.pix_fmt
-                encoder = RGBEncoderConfig(vcodec=config.vcodec, **extra)
-                ds = LeRobotDataset.create(
+                ds = _dataset_class().create(
                     repo_id=config.repo_id or f"local/{out.name}",
                     fps=int(round(fps)),
                     features=feats,
                     root=tmp,
                     robot_type=getattr(getattr(source, "mapping", None), "robot_type", None) or "unknown",
                     use_videos=True,
-                    rgb_encoder=encoder,
-                    # Not lerobot's streaming encoder: built for live recording, it drops frames when the
-                    # encoder falls behind. Frames go to temporary PNGs and are encoded per episode.
-                    streaming_encoding=False,
+                    rgb_encoder=video_encoder(config),
+                    # The writer's streaming seam, with our encoder in it (see _dataset_class).
+                    streaming_encoding=True,
+                    encoder_queue_maxsize=ENCODER_QUEUE,
+                    encoder_threads=encoder_threads(len(shapes)),
                     video_backend=config.video_backend,
                 )
+                frame_encoder = ds.writer._streaming_encoder
+                if not isinstance(frame_encoder, FrameEncoder):  # lerobot changed its seam: fail loudly
+                    raise TypeError(f"lerobot's writer did not take the ingest encoder: {frame_encoder!r}")
             try:
                 _check_compatible(ep, fps, shapes, ds.features)
-                _write_episode(ds, ep, on_frame)
+                frame_encoder.expect(ep.length)
+                _write_episode(ds, frame_encoder, ep, on_frame)
             except IngestError as err:
                 err = err.located(episode=ep.episode_index, file=ep.origin)
                 ds.clear_episode_buffer()
@@ -216,6 +244,46 @@ def _run(config: ConvertConfig, on_frame, on_episode) -> ConvertReport:
     return report
 
 
+def video_encoder(config: ConvertConfig):
+    """lerobot's `RGBEncoderConfig` for the codec options (None: lerobot's default for that option)."""
+    from lerobot.configs.video import RGBEncoderConfig
+
+    extra = {"crf": config.crf} if config.crf is not None else {}
+    if config.pix_fmt is not None:
+        extra["pix_fmt"] = config.pix_fmt
+    return RGBEncoderConfig(vcodec=config.vcodec, **extra)
+
+
+def encoder_threads(n_cameras: int) -> int:
+    """Codec threads per camera: the cores shared among the cameras' encoder threads. x264's own default
+    (1.5 frame threads per core, per encoder) re-creates a thread pool for every episode's short file and
+    oversubscribes the cores with several cameras."""
+    return max(1, len(os.sched_getaffinity(0)) // max(1, n_cameras))
+
+
+ENCODER_QUEUE = 16  # frames buffered per camera between the reader and its encoder thread
+
+
+def _dataset_class():
+    """`LeRobotDataset` with `FrameEncoder` as its streaming encoder.
+
+    lerobot's writer stays for what it does well: the parquet layout, the metadata and episode index, the
+    stats (per episode and aggregated), the chunked MP4 files with each episode's from/to timestamps and
+    info.json's `video.*` block. Only the image path is replaced, because both of lerobot's are wrong for
+    conversion: the default one writes every frame to a PNG on the calling thread and decodes them all
+    again to encode and to sample stats (that was 1/60 of the read speed), and its streaming encoder drops
+    frames when its queue is full. `_build_streaming_encoder` is the factory `create` calls for that
+    encoder; overriding it keeps every other line of the writer lerobot's own."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    class IngestDataset(LeRobotDataset):
+        @staticmethod
+        def _build_streaming_encoder(fps, rgb_encoder, depth_encoder, encoder_queue_maxsize, encoder_threads):
+            return FrameEncoder(fps, rgb_encoder, encoder_threads, queue_size=encoder_queue_maxsize)
+
+    return IngestDataset
+
+
 def _check_compatible(ep: Episode, fps: float, shapes: dict, feats: dict) -> None:
     if abs(ep.fps - fps) > 1e-6:
         raise IngestError(f"episode runs at {ep.fps} fps, the dataset at {fps}")
@@ -226,7 +294,7 @@ def _check_compatible(ep: Episode, fps: float, shapes: dict, feats: dict) -> Non
             raise IngestError(f"{key} has {arr.shape[1]} values, the dataset {feats[key]['shape'][0]}")
 
 
-def _write_episode(ds, ep: Episode, on_frame) -> None:
+def _write_episode(ds, frame_encoder: FrameEncoder, ep: Episode, on_frame) -> None:
     for t, images in enumerate(ep.frame_sets()):
         frame = dict(images)
         frame[STATE_KEY] = ep.state[t]
@@ -238,8 +306,11 @@ def _write_episode(ds, ep: Episode, on_frame) -> None:
             raise IngestError(f"frame {t} rejected by the LeRobot writer: {err}", index=t) from None
         if on_frame is not None:
             on_frame(1)
-    # In-process encoding: FFmpeg's log level set here applies, and no process pool per episode.
-    ds.save_episode(parallel_encoding=False)
+    # Flush the encoders and check every camera's frame count first: a failure here is the episode's,
+    # before the writer has written any of its rows. Then the writer writes the parquet rows, metadata and
+    # stats and appends the videos to the chunk files.
+    frame_encoder.close_episode()
+    ds.save_episode()
 
 
 def _write_report(path: Path, config: ConvertConfig, source, report: ConvertReport) -> None:

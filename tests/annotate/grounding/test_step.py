@@ -17,6 +17,7 @@ from grounding_helpers import assert_valid_rows, subtasks_for
 from sam3d.annotate.grounding.instances import rank_instances
 from sam3d.annotate.grounding.step import GroundingConfig, GroundingEpisode, GroundingStep
 from sam3d.demo.sample import make_episode
+from sam3d.schemas.manifest import TokenMaskRule
 
 FRONT = "observation.images.front"
 FORCED = GroundingConfig(box_threshold=0.0, text_threshold=0.0, redetect_every=25)
@@ -179,7 +180,8 @@ def test_step_record_for_the_manifest(detector, segmenter):
     assert rec.name == "grounding" and rec.version == GroundingStep.version
     assert rec.model_ids == [detector.model_id, segmenter.model_id]
     assert rec.weight_hashes[detector.model_id] == detector.weights_sha256
-    assert rec.config["redetect_every"] == 25 and rec.config["token_mask"] == {"tau": 0.5, "dilation": 0}
+    assert rec.config["redetect_every"] == 25
+    assert rec.config["token_mask"] == TokenMaskRule().model_dump() and rec.config["token_mask"]["tau"] == 0.5
     other = GroundingStep(detector, segmenter, replace(FORCED, redetect_every=10)).record()
     assert other.config_hash != rec.config_hash
 

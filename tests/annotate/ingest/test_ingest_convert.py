@@ -1,4 +1,5 @@
-"""Bag / MCAP -> LeRobot v3 with lerobot's own writer: the round trip, atomic output, and the CLI."""
+"""Bag / MCAP -> LeRobot v3 with lerobot's own writer (frames encoded by `encode.FrameEncoder`): the round trip,
+atomic output, and the CLI."""
 
 import json
 import math
