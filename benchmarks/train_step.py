@@ -9,7 +9,11 @@
 - `cache_join_ratio`: the time to produce a batch (lerobot's video decode of every sample + collation) with
   the store's targets joined over the same batch without them, on a LeRobot v3 dataset written by lerobot
   and a store with D_T = 1024 fp16 object tokens. Both collate the same decoded samples (decoding is timed
-  once per batch: its run-to-run variance is far larger than the join), medians over batches.
+  once per batch: its run-to-run variance is far larger than the join), medians over batches. The store is
+  read as training reads it (`sam3d.train.data.CheckedStoreReader`: plain reads, each pack's identity
+  checked before its read).
+- On stderr: the store verification `sam3d train` runs before step 1 (sha256 of every file, GB/s), on that
+  store and on one 256 MB file (`--hash-mb`).
 
 Details go to stderr; stdout holds exactly the two BENCH lines.
 """
@@ -110,13 +114,17 @@ def cache_join_ratio(batches: int, batch: int) -> float:
 
     from fixtures.store import write_sample_store  # fixture writers only
     from sam3d.demo.sample import make_dataset
-    from sam3d.schemas.store import StoreReader
-    from sam3d.train.data import TargetJoin
+    from sam3d.train.data import TargetJoin, open_checked_store, verify_for_training
 
     with tempfile.TemporaryDirectory() as tmp:
         ds, episodes = make_dataset(Path(tmp) / "dataset", n_episodes=4, n_frames=40)
         write_sample_store(Path(tmp) / "store", Path(tmp) / "dataset", episodes, dim=1024)
-        store = StoreReader(Path(tmp) / "store")
+        v = verify_for_training(Path(tmp) / "store", "full", progress=False)
+        log(
+            f"verify (full) of the store: {v.bytes_hashed / 1e6:.1f} MB in {v.seconds * 1e3:.0f} ms, "
+            f"{v.gb_per_s:.2f} GB/s including the per-file parquet/header checks"
+        )
+        store = open_checked_store(Path(tmp) / "store")
         with_targets, without = TargetJoin(store), TargetJoin(None)
         rng = np.random.default_rng(0)
         decode, plain, joined = [], [], []
@@ -147,6 +155,21 @@ def cache_join_ratio(batches: int, batch: int) -> float:
         return mw / mo
 
 
+def sha256_gb_per_s(megabytes: int) -> tuple[float, float]:
+    """-> (wall, per CPU-second) GB/s of sha256 over one file warm in the page cache, with the helper
+    verification uses. On a shared machine the CPU figure is the one that carries over."""
+    from sam3d.schemas.fileio import sha256_file
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "blob"
+        path.write_bytes(os.urandom(megabytes << 20))
+        sha256_file(path)  # warm
+        t, c = time.perf_counter(), time.process_time()
+        sha256_file(path)
+        gb = (megabytes << 20) / 1e9
+        return gb / (time.perf_counter() - t), gb / (time.process_time() - c)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--steps", type=int, default=8, help="timed steps of each policy, after warm-up")
@@ -156,6 +179,7 @@ def main() -> None:
         "--mask-fraction", type=float, default=0.15, help="share of image tokens that are object tokens"
     )
     p.add_argument("--join-batches", type=int, default=12, help="timed batches of the cache join benchmark")
+    p.add_argument("--hash-mb", type=int, default=256, help="size of the file sha256 is timed on (MB)")
     p.add_argument(
         "--threads", type=int, default=1, help="torch intra-op threads (1: steadier on a shared CPU)"
     )
@@ -171,6 +195,10 @@ def main() -> None:
     ratio = cache_join_ratio(args.join_batches, 8)
     print(
         f"BENCH cache_join_ratio={ratio:.3f} target=<=1.05 {'PASS' if ratio <= 1.05 else 'FAIL'}", flush=True
+    )
+    wall, cpu = sha256_gb_per_s(args.hash_mb)
+    log(
+        f"sha256 of a {args.hash_mb} MB file (page cache): {wall:.2f} GB/s wall, {cpu:.2f} GB/s per CPU-second"
     )
 
 

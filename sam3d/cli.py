@@ -81,7 +81,18 @@ class LazyGroup(TyperGroup):
         # Shell completion is offered once, by the root, not by every subcommand.
         cmd.params = [p for p in cmd.params if p.name not in ("install_completion", "show_completion")]
         cmd.short_help = cmd.short_help or short_help
+        _plain_help(cmd)
         return cmd
+
+
+def _plain_help(cmd: click.Command) -> None:
+    """Click's own help layout for `cmd` and its subcommands, instead of Typer's rich panels: at 80 columns
+    the panels fold long option names over two lines (`--gradient-checkpoin` / `ting`), while click puts a
+    long name on a line of its own and never breaks it."""
+    if hasattr(cmd, "rich_markup_mode"):
+        cmd.rich_markup_mode = None
+    for sub in getattr(cmd, "commands", {}).values():
+        _plain_help(sub)
 
 
 app = typer.Typer(
@@ -91,6 +102,7 @@ app = typer.Typer(
     "trains lerobot's pi0 against the cached targets.",
     no_args_is_help=True,
     add_completion=False,
+    rich_markup_mode=None,  # the same plain layout as every subcommand's help (see `_plain_help`)
     context_settings={"help_option_names": ["-h", "--help"]},
 )
 

@@ -45,6 +45,7 @@ class Report:
     episodes_planned: int = 0
     rows: int = 0
     tokens: int = 0
+    bytes_hashed: int = 0  # bytes whose sha256 was recomputed (0 with checksums=False: the quick mode)
 
     @property
     def exit_code(self) -> int:
@@ -59,7 +60,9 @@ class Report:
 def verify_store(
     root: str | Path, checksums: bool = True, progress: Callable[[int, int], None] | None = None
 ) -> Report:
-    """Check every finished episode's files and the journal against the manifest."""
+    """Check every finished episode's files and the journal against the manifest. `checksums=False` is the
+    quick mode: files present, their parquet and safetensors headers readable and consistent, no hashing.
+    `progress(n, total)` is called after each finished episode."""
     root = Path(root)
     report = Report(root)
     try:
@@ -122,6 +125,7 @@ def _verify_episode(root: Path, m: Manifest, entry: JournalEntry, report: Report
         return
     if checksums:
         for kind, rel in expected.items():
+            report.bytes_hashed += paths[kind].stat().st_size
             if rel in entry.files and sha256_file(paths[kind]) != entry.files[rel]:
                 report.add(
                     paths[kind], f"episode {ep}: sha256 differs from the journal (file changed after writing)"
@@ -225,6 +229,11 @@ def _verify_episode(root: Path, m: Manifest, entry: JournalEntry, report: Report
             return
         if not cols["has_target"][i] and counts[i]:
             report.add(paths["frames"], f"{where}: has no target but {counts[i]} object tokens")
+            return
+        if cols["has_target"][i] and not counts[i] and m.token_mask.fallback != "none":
+            # The small-object fallback (schemas.grid.token_cells) gives every non-empty mask a token;
+            # format-1.0 stores (fallback "none") may hold such rows.
+            report.add(paths["frames"], f"{where}: has a target but an empty token mask")
             return
         s = cols["subtask_index"][i]
         if not 0 <= s < len(sub.subtasks) or sub.subtask_of_frame(frame) != s:

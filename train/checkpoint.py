@@ -116,7 +116,9 @@ def save_checkpoint(
         optimizer,
         scheduler,
         num_processes=num_processes,
-        batch_size=train_config["batch_size"],
+        batch_size=data_state.get(
+            "batch_size_per_process", train_config["batch_size"]
+        ),  # lerobot's: per process
         optim_state_dict=optim_state,
     )
     if ema is not None:

@@ -1,8 +1,9 @@
 """`sam3d train` and `sam3d export`. Typer is only the shell: each builds a frozen config and calls `run`.
 Heavy imports (torch, lerobot) happen inside the commands so `sam3d --help` stays fast.
 
-Exit codes: 0 done; 2 bad input (a store that does not fit the policy or the dataset, a run folder that
-does not hold what the flags say, a checkpoint whose weights don't match), with the reason on stderr.
+Exit codes: 0 done; 2 bad input (a store that does not verify, is incomplete or does not fit the policy or
+the dataset, a batch the processes cannot share, a run folder that does not hold what the flags say, a
+checkpoint whose weights don't match, a token pack that changed mid-run), with the reason on stderr.
 """
 
 from __future__ import annotations
@@ -63,7 +64,13 @@ def train(
             "Default: the preset's (tiny: random)."
         ),
     ] = None,
-    batch_size: Annotated[int | None, typer.Option(help="Samples per process per micro-batch.")] = None,
+    batch_size: Annotated[
+        int | None,
+        typer.Option(
+            help="Global samples per micro-batch, as openpi's: each of W processes takes batch-size / W "
+            "(refused unless W divides it)."
+        ),
+    ] = None,
     grad_accum: Annotated[int | None, typer.Option(help="Micro-batches per optimiser step.")] = None,
     num_workers: Annotated[int | None, typer.Option(help="DataLoader worker processes.")] = None,
     align_alpha: Annotated[
@@ -101,12 +108,36 @@ def train(
         int | None, typer.Option(help="Checkpoint every N steps (0: only at the end).")
     ] = None,
     log_every: Annotated[int | None, typer.Option(help="Log metrics every N steps.")] = None,
+    verify: Annotated[
+        str | None,
+        typer.Option(
+            help="Check of the store before step 1: full (every file's sha256 against the journal) or quick "
+            "(files present, sizes and headers readable; no hashing). Default: full."
+        ),
+    ] = None,
+    allow_incomplete: Annotated[
+        bool,
+        typer.Option(
+            "--allow-incomplete",
+            help="Train on the store's finished episodes only; the dataset's other episodes are left out of "
+            "sampling (listed in train_config.json).",
+        ),
+    ] = False,
+    print_lerobot_command: Annotated[
+        bool,
+        typer.Option(
+            "--print-lerobot-command",
+            help="Print the equivalent lerobot-train command line for this run and exit without training.",
+        ),
+    ] = False,
 ) -> None:
     """Train pi0 with the cached object-centric alignment loss (the `pi0_align` lerobot policy)."""
     options = dict(locals())  # every parameter, named as the preset override it is
     from sam3d.train.presets import preset as make_preset
 
     ema = options.pop("ema_decay")
+    print_only = options.pop("print_lerobot_command")
+    options["allow_incomplete"] = allow_incomplete or None
     # A ValueError here is an option's bad value (an unknown preset, --steps 0): exit 2.
     with user_errors(ValueError):
         cfg = make_preset(
@@ -114,6 +145,16 @@ def train(
         )
         if ema is not None:  # --ema 0 turns the preset's EMA off, so 0 cannot mean "the preset's"
             cfg = dataclasses.replace(cfg, ema_decay=ema or None)
+
+    if print_only:
+        from sam3d.train.lerobot_command import format_command, lerobot_command
+
+        with user_errors():
+            args, notes = lerobot_command(cfg)
+        for note in notes:
+            typer.echo(f"note: {note}", err=True)
+        typer.echo(format_command(args))
+        return
 
     from sam3d.train.loop import run
 

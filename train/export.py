@@ -90,6 +90,7 @@ def run(cfg: ExportConfig) -> Path:
     for f in pretrained.iterdir():  # the processors: their JSON and their state (normalisation statistics)
         if f.name.startswith("policy_") and f.suffix in (".json", ".safetensors"):
             shutil.copy2(f, tmp / f.name)
+    _drop_align_join(tmp / PREPROCESSOR)
     tok = Path(align_cfg.tokenizer_name)
     if tok.is_dir():  # a local tokenizer travels with the checkpoint
         shutil.copytree(tok, tmp / TOKENIZER_DIR)
@@ -127,6 +128,17 @@ def check_against_pi0(config, state: dict, tiny) -> None:
             f"exported weights do not match pi0: missing {missing[:3]}, unexpected {extra[:3]}, "
             f"shape mismatches {shapes[:3]}"
         )
+
+
+def _drop_align_join(preprocessor_json: Path) -> None:
+    """A lerobot-train run's preprocessor starts with the target join (`--policy.align_store`): training
+    only, and a class plain lerobot does not have, so the plain checkpoint goes without it."""
+    if not preprocessor_json.is_file():
+        return
+    spec = json.loads(preprocessor_json.read_text())
+    steps = [s for s in spec["steps"] if not s.get("class", "").endswith(".AlignTargetJoinStep")]
+    if len(steps) != len(spec["steps"]):
+        preprocessor_json.write_text(json.dumps(spec | {"steps": steps}, indent=2) + "\n")
 
 
 def _point_tokenizer_at(preprocessor_json: Path, tokenizer_dir: Path) -> None:

@@ -2,6 +2,11 @@
 setup (run folder, store and dataset checked against the policy, model, data, optimiser), the loop (one
 optimiser step of `grad_accum` micro-batches; once in a while log and save), the end (loss curve).
 
+Before step 1, and before anything is written, the store is verified against its journal (sha256 of every
+file, or the quick mode's headers only), its completeness against the dataset (or, allow_incomplete, the
+unfinished episodes left out of sampling) and its manifest against the policy and the dataset.
+
+The batch size is global (openpi's): each of W processes takes batch_size / W.
 One process, or DDP under `torchrun`/`accelerate launch` (FSDP2 with `fsdp=True`), bf16 autocast over fp32
 master weights, gradient checkpointing, openpi's cosine schedule, optional EMA. A resumed run restores the
 weights, optimiser, scheduler, EMA, RNG and data position, so it continues exactly as a straight run would.
@@ -10,6 +15,7 @@ weights, optimiser, scheduler, EMA, RNG and data position, so it continues exact
 from __future__ import annotations
 
 import math
+import os
 import time
 from contextlib import nullcontext
 from pathlib import Path
@@ -20,14 +26,18 @@ from sam3d.errors import UserError
 from sam3d.train import checkpoint as ckpt_io
 from sam3d.train.data import (
     EpochSampler,
+    PackReadError,
     SeededItems,
     TargetJoin,
     check_store,
     color_jitter,
+    dataset_meta_of,
     dataset_root,
-    open_dataset_meta,
-    open_store,
+    open_checked_store,
     policy_cameras,
+    read_store_manifest,
+    training_episodes,
+    verify_for_training,
 )
 from sam3d.train.metrics import Metrics, plot_loss_curve
 from sam3d.train.policy.configuration_pi0_align import PI0AlignConfig
@@ -49,16 +59,32 @@ def run(cfg: TrainConfig) -> Path:
 
     from sam3d.train.policy.processor_pi0_align import make_pi0_align_pre_post_processors
 
-    # ---- setup: the run folder, then store + dataset checked against the policy before anything heavy
+    # ---- setup: the run folder, then store + dataset checked against the policy before anything heavy,
+    # cheapest check first; the hashing last of them.
     run_dir = Path(cfg.out)
     resume_from = resolve_run_dir(run_dir, cfg)
-    store = open_store(cfg.cache)
-    ds_meta = open_dataset_meta(store)
+    manifest = read_store_manifest(Path(cfg.cache))
+    ds_meta = dataset_meta_of(cfg.cache, manifest)
     if resume_from is not None:
         policy_cfg = PI0AlignConfig.from_pretrained(resume_from / ckpt_io.PRETRAINED)
     else:
-        policy_cfg = build_policy_config(cfg, store.manifest, ds_meta, run_dir)
-    check_store(store.manifest, policy_cfg, ds_meta, store)
+        policy_cfg = build_policy_config(cfg, manifest, ds_meta, run_dir)
+    check_store(manifest, policy_cfg, ds_meta)
+    episodes, left_out = training_episodes(cfg.cache, ds_meta, cfg.allow_incomplete)
+    if resume_from is not None:
+        import json
+
+        then = json.loads((run_dir / ckpt_io.TRAIN_CONFIG).read_text()).get("store", {}).get("episodes")
+        if then is not None and then != episodes:
+            raise ckpt_io.RunDirError(
+                f"{run_dir}: the run trained on episodes {then}, the store now has {episodes} finished; the "
+                "data order would change mid-run, so start a new run (another --out) on the grown store"
+            )
+    # Every process checks the store; one hashes it (the others would only read the same bytes again).
+    rank0 = os.environ.get("RANK", "0") == "0"
+    verified = verify_for_training(cfg.cache, cfg.verify if rank0 else "quick", progress=rank0)
+    store = open_checked_store(cfg.cache)
+    check_store(manifest, policy_cfg, ds_meta, store)
     if cfg.ema_decay is not None and cfg.fsdp:
         raise SetupError("EMA is kept on full (unsharded) weights; use it without --fsdp")
     accelerator = make_accelerator(cfg)
@@ -68,6 +94,13 @@ def run(cfg: TrainConfig) -> Path:
             f"--fsdp needs CUDA processes under torchrun/accelerate launch; this is "
             f"{accelerator.distributed_type.name} on {accelerator.device}"
         )
+    world = accelerator.num_processes
+    if cfg.batch_size % world:
+        raise SetupError(
+            f"--batch-size {cfg.batch_size} is the global batch (openpi's): {world} processes cannot share it "
+            f"evenly; use a multiple of {world}"
+        )
+    per_process = cfg.batch_size // world
     # Only now, with the inputs known good, does anything get written.
     if accelerator.is_main_process:
         run_dir.mkdir(parents=True, exist_ok=True)
@@ -77,6 +110,16 @@ def run(cfg: TrainConfig) -> Path:
     accelerator.wait_for_everyone()
     main = accelerator.is_main_process
     log0 = tqdm.write if main else (lambda *_: None)  # rank-0 logging, one place
+    log0(
+        f"store {store.root}: {verified.mode} verification of {verified.episodes} episode(s) passed"
+        + (
+            f" ({verified.bytes_hashed / 1e9:.3f} GB hashed at {verified.gb_per_s:.2f} GB/s)"
+            if verified.bytes_hashed
+            else ""
+        )
+    )
+    if left_out:
+        log0(f"--allow-incomplete: training on episodes {episodes}; left out (no targets): {left_out}")
     policy_cfg.device = accelerator.device.type
     # What can fail for want of a file (the tokenizer, the base weights) fails before the model is built.
     try:
@@ -105,11 +148,13 @@ def run(cfg: TrainConfig) -> Path:
         video_backend="pyav",
         delta_timestamps={"action": [i / fps for i in policy_cfg.action_delta_indices]},
         image_transforms=color_jitter() if cfg.color_jitter else None,
+        # Episodes without targets are not sampled at all (never trained on the action loss alone).
+        episodes=episodes if left_out else None,
     )
     sampler = EpochSampler(len(dataset), cfg.seed, accelerator.process_index, accelerator.num_processes)
     loader = torch.utils.data.DataLoader(
         SeededItems(dataset, cfg.seed),
-        batch_size=cfg.batch_size,
+        batch_size=per_process,
         sampler=sampler,
         drop_last=True,
         collate_fn=TargetJoin(store, ds_meta.has_language_columns),
@@ -119,11 +164,9 @@ def run(cfg: TrainConfig) -> Path:
         # Its own generator: creating an iterator must not draw from the global RNG (the noise's).
         generator=torch.Generator().manual_seed(cfg.seed),
     )
-    per_epoch = len(sampler.order(0)) // cfg.batch_size
+    per_epoch = len(sampler.order(0)) // per_process
     if per_epoch == 0:
-        raise SetupError(
-            f"{len(sampler.order(0))} frames per process, less than one batch of {cfg.batch_size}"
-        )
+        raise SetupError(f"{len(sampler.order(0))} frames per process, less than one batch of {per_process}")
 
     optimizer = torch.optim.AdamW(
         policy.parameters(), lr=cfg.lr, betas=cfg.betas, eps=cfg.eps, weight_decay=cfg.weight_decay
@@ -141,9 +184,11 @@ def run(cfg: TrainConfig) -> Path:
         log0(f"resumed from {resume_from} at step {state['step']}")
     step, consumed = state["step"], state["micro_batches"]
     if main:
-        ckpt_io.write_json(run_dir / ckpt_io.TRAIN_CONFIG, resolved_config(cfg, accelerator, store, ds_meta))
+        resolved = resolved_config(cfg, accelerator, store, ds_meta, verified, episodes, left_out)
+        resolved["store"]["frames_sampled"] = len(dataset)
+        ckpt_io.write_json(run_dir / ckpt_io.TRAIN_CONFIG, resolved)
     metrics = Metrics(run_dir, step, enabled=main)
-    batches = iterate(loader, sampler, consumed, per_epoch, cfg.batch_size)
+    batches = iterate(loader, sampler, consumed, per_epoch, per_process)
     progress = tqdm(total=cfg.steps, initial=step, disable=not main, desc="train", dynamic_ncols=True)
     # bf16 compute over fp32 master weights. Our own autocast rather than Accelerator(mixed_precision=...):
     # accelerate's process-wide state refuses a second run with another precision in the same process.
@@ -155,7 +200,7 @@ def run(cfg: TrainConfig) -> Path:
         t0 = time.perf_counter()
         sums = {"flow_loss": 0.0, "align_loss": 0.0, "loss": 0.0}
         for micro in range(cfg.grad_accum):
-            batch = preprocessor(next(batches))
+            batch = preprocessor(next_batch(batches))
             last_micro = micro == cfg.grad_accum - 1
             # Gradients are all-reduced once per optimiser step, on the last micro-batch.
             with nullcontext() if last_micro else accelerator.no_sync(model):
@@ -176,7 +221,7 @@ def run(cfg: TrainConfig) -> Path:
 
         # ---- once in a while: log, save
         if step % cfg.log_every == 0 or step == cfg.steps:
-            samples = cfg.batch_size * cfg.grad_accum * accelerator.num_processes
+            samples = cfg.batch_size * cfg.grad_accum
             # Each process saw its own shard of the batch: log the mean over processes (a collective).
             local = torch.tensor(list(sums.values()), dtype=torch.float64, device=accelerator.device)
             means = accelerator.reduce(local, "mean")
@@ -208,6 +253,7 @@ def run(cfg: TrainConfig) -> Path:
                         "epoch": epoch,
                         "batch_in_epoch": offset,
                         "world_size": accelerator.num_processes,
+                        "batch_size_per_process": per_process,
                     },
                     train_config=cfg.to_dict(),
                     ema=ema.state if ema else None,
@@ -231,6 +277,16 @@ class SetupError(UserError, ValueError):
     """The requested training setup cannot run here (the message says why)."""
 
 
+def next_batch(batches):
+    """The next batch; a token pack unreadable mid-run stops the run with its own message (a DataLoader
+    worker re-raises it wrapped in its traceback)."""
+    try:
+        return next(batches)
+    except PackReadError as e:
+        text = str(e)
+        raise PackReadError(text.rsplit("PackReadError: ", 1)[-1].strip()) from None
+
+
 def resolve_run_dir(run_dir: Path, cfg: TrainConfig) -> Path | None:
     """The checkpoint to resume from (None for a fresh run); refuses to mix two runs in one folder."""
     last = ckpt_io.last_checkpoint(run_dir)
@@ -249,12 +305,13 @@ def resolve_run_dir(run_dir: Path, cfg: TrainConfig) -> Path | None:
 
     saved = json.loads((last / ckpt_io.TRAIN_CONFIG).read_text())
     now = cfg.to_dict()
-    # Only the length of the run may change on resume (and the flag itself).
+    defaults = TrainConfig().to_dict()  # a run saved before a field existed had its default
+    # Only the length of the run may change on resume (and the flag itself, and how the store is checked).
     diff = [
         k
         for k in now
-        if k not in ("steps", "resume")
-        and json.dumps(saved.get(k), default=str) != json.dumps(now[k], default=str)
+        if k not in ("steps", "resume", "verify")
+        and json.dumps(saved.get(k, defaults[k]), default=str) != json.dumps(now[k], default=str)
     ]
     if diff:
         raise ckpt_io.RunDirError(
@@ -380,12 +437,15 @@ class Ema:
             self.state[k].copy_(v)
 
 
-def resolved_config(cfg: TrainConfig, accelerator, store, ds_meta) -> dict:
+def resolved_config(
+    cfg: TrainConfig, accelerator, store, ds_meta, verified, episodes: list[int], left_out: list[int]
+) -> dict:
     m = store.manifest
     return {
         **cfg.to_dict(),
         "world_size": accelerator.num_processes,
-        "effective_batch_size": cfg.batch_size * cfg.grad_accum * accelerator.num_processes,
+        "batch_size_per_process": cfg.batch_size // accelerator.num_processes,
+        "effective_batch_size": cfg.batch_size * cfg.grad_accum,
         "device": str(accelerator.device),
         "mixed_precision": "bf16 autocast" if cfg.bf16 else "fp32",
         "store": {
@@ -396,5 +456,8 @@ def resolved_config(cfg: TrainConfig, accelerator, store, ds_meta) -> dict:
             "teacher_dim": m.teacher.dim,
             "frames_with_targets": len(store),
             "dataset_frames": ds_meta.total_frames,
+            "verify": verified.to_dict(),
+            "episodes": episodes,  # the dataset episodes trained on
+            "episodes_left_out": left_out,  # without targets, not sampled (--allow-incomplete)
         },
     }

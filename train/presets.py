@@ -1,5 +1,8 @@
 """Training configs as frozen dataclasses, and the named presets `sam3d train --preset` picks from.
 
+`batch_size` is global, as openpi's: under DDP each of W processes takes batch_size / W (refused when W does
+not divide it), so a preset trains the same recipe on any number of processes.
+
 `tiny` trains a tiny random-weight pi0 (train/tiny.py) with a tiny local tokenizer: seconds per step on a
 CPU, for tests and the demo. `pi0_libero` mirrors openpi's `pi0_libero` recipe (batch 32, 30k steps,
 action horizon 50, AdamW 0.9/0.95, cosine peak 2.5e-5 with 1k warmup to 2.5e-6, clip 1.0, EMA 0.99, bf16)
@@ -46,7 +49,7 @@ class TrainConfig:
     resume: bool = False
     init: str | None = None  # base pi0 weights: a local checkpoint dir or a hub id; None = random init
     seed: int = 42
-    batch_size: int = 4  # per process
+    batch_size: int = 4  # global, as openpi's: each of W processes takes batch_size / W
     grad_accum: int = 1
     num_workers: int = 0
     lr: float = 1e-3  # peak
@@ -64,6 +67,8 @@ class TrainConfig:
     color_jitter: bool = False
     log_every: int = 1
     save_every: int = 0  # 0: only at the end
+    verify: str = "full"  # the store's check before step 1: "full" (sha256 of every file) or "quick"
+    allow_incomplete: bool = False  # train on the store's finished episodes only, leave the rest out
     policy: PolicySpec = field(default_factory=PolicySpec)
 
     def __post_init__(self):
@@ -71,6 +76,8 @@ class TrainConfig:
             raise ValueError("steps, batch_size, grad_accum and log_every must be >= 1")
         if self.save_every < 0 or self.num_workers < 0:
             raise ValueError("save_every and num_workers must be >= 0")
+        if self.verify not in ("full", "quick"):
+            raise ValueError(f"verify must be 'full' or 'quick', got {self.verify!r}")
         if self.ema_decay is not None and not 0.0 < self.ema_decay < 1.0:
             raise ValueError(f"ema_decay must be in (0, 1), got {self.ema_decay}")
 

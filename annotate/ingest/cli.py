@@ -27,6 +27,7 @@ class InspectConfig:
     file: Path
     mapping_out: Path | None = None
     overwrite: bool = False
+    json: bool = False
 
 
 @ingest_app.command("inspect")
@@ -48,95 +49,104 @@ def inspect_cmd(
     overwrite: Annotated[
         bool, typer.Option("--overwrite", help="Replace an existing --mapping-out file.")
     ] = InspectConfig.overwrite,
+    json: Annotated[
+        bool,
+        typer.Option(
+            "--json",
+            help="Print the report as JSON (topics, notes, the proposed mapping's text) for scripts.",
+        ),
+    ] = InspectConfig.json,
 ) -> None:
-    """List topics, types, counts, rates and the time span, and propose a mapping."""
+    """List topics, types, counts, rates and the time span (one line per topic), and propose a mapping."""
     with user_errors():
-        run_inspect(InspectConfig(file, mapping_out, overwrite))
+        run_inspect(InspectConfig(file, mapping_out, overwrite, json))
 
 
 def run_inspect(config: InspectConfig) -> None:
+    import json
+
     from rich.console import Console
-    from rich.markup import escape
-    from rich.table import Table
 
     from sam3d.annotate.ingest import detect_format
     from sam3d.annotate.ingest.base import IngestError
 
-    console = Console()
+    # Progress and messages on stderr: stdout holds the report only (a table that is never wrapped, or JSON).
+    err = Console(stderr=True, highlight=False)
     kind = detect_format(config.file)
     if kind != "ros":
-        _inspect_dataset(config.file, console)
+        summary = _inspect_dataset(config.file)
         if config.mapping_out:
             raise IngestError("a LeRobot or CALVIN input needs no mapping; nothing written", file=config.file)
+        typer.echo(json.dumps(summary, indent=1) if config.json else _dataset_line(summary))
         return
     from rich.progress import Progress, SpinnerColumn, TextColumn
 
-    from sam3d.annotate.ingest.inspect import inspect_path
+    from sam3d.annotate.ingest.inspect import inspect_path, report_json, table_lines
 
     with Progress(
         SpinnerColumn(),
         TextColumn("{task.description} {task.completed} messages"),
-        console=console,
+        console=err,
         transient=True,
     ) as bar:
         task = bar.add_task("reading", total=None)
         report = inspect_path(config.file, progress=lambda: bar.advance(task))
-    table = Table(
-        title=escape(f"{config.file}  ({report.duration_s:.2f} s, {report.message_count} messages)")
-    )
-    for col in ("topic", "type", "count", "rate Hz", "first s", "last s", "notes"):
-        table.add_column(col, overflow="fold")
-    for t in report.topics:
-        table.add_row(
-            t.topic,
-            t.msgtype,
-            str(t.count),
-            f"{t.rate_hz:.2f}" if t.rate_hz else "-",
-            f"{t.first_s:.3f}" if t.first_s is not None else "-",
-            f"{t.last_s:.3f}" if t.last_s is not None else "-",
-            f"[red]cannot decode: {escape(t.problem)}[/]" if t.problem else escape(t.detail),
-        )
-    console.print(table)
-    for note in report.notes:
-        console.print(f"[yellow]note:[/] {escape(note)}", highlight=False)
-    if report.proposal is None:
-        console.print("[yellow]no camera topic found: no mapping proposed[/]")
-        if config.mapping_out:
+    out = Path(config.mapping_out) if config.mapping_out else None
+    if out is not None:
+        if report.proposal is None:
             raise IngestError("no camera topic to propose a mapping from; nothing written", file=config.file)
-        return
-    text = report.mapping_text()
-    if config.mapping_out is None:
-        console.print("\n[bold]proposed mapping[/] (write it with --mapping-out M.toml):")
-        sys.stdout.write(text)
-        return
-    out = Path(config.mapping_out)
-    if out.exists() and not config.overwrite:
-        raise IngestError("mapping file exists (pass --overwrite to replace it)", file=out)
-    atomic_write(out, text)
-    console.print(
-        f"wrote the proposed mapping to {out}: check it, then `sam3d ingest convert {config.file} "
-        f"--mapping {out} --out DIR`",
-        highlight=False,
-    )
+        if out.exists() and not config.overwrite:
+            raise IngestError("mapping file exists (pass --overwrite to replace it)", file=out)
+    if config.json:
+        typer.echo(json.dumps(report_json(report), indent=1))
+    else:
+        lines = [f"{config.file}  ({report.duration_s:.2f} s, {report.message_count} messages)", ""]
+        lines += table_lines(report)
+        lines += [f"note: {note}" for note in report.notes]
+        if report.proposal is None:
+            lines.append("no camera topic found: no mapping proposed")
+        elif out is None:
+            lines += ["", "proposed mapping (write it with --mapping-out M.toml):"]
+        typer.echo("\n".join(lines))
+        if report.proposal is not None and out is None:
+            sys.stdout.write(report.mapping_text())
+    if out is not None:
+        atomic_write(out, report.mapping_text())
+        err.print(
+            f"wrote the proposed mapping to {out}: check it, then `sam3d ingest convert {config.file} "
+            f"--mapping {out} --out DIR`",
+            soft_wrap=True,
+        )
 
 
-def _inspect_dataset(path: Path, console) -> None:
+def _inspect_dataset(path: Path) -> dict:
     from sam3d.annotate.ingest import open_source
 
     src = open_source(path)
     n = frames = 0
+    last = None
     for ep in src.episodes():
         n += 1
         frames += ep.length
         last = ep
-    if not n:
-        console.print(f"{path}: no episodes")
-        return
-    console.print(
-        f"{path}: {type(src).__name__}, {n} episodes, {frames} frames at {last.fps:g} fps, cameras "
-        f"{', '.join(last.camera_keys)}, state {last.state.shape[1]}, action {last.action.shape[1]}; "
-        "read directly, no mapping needed",
-        highlight=False,
+    summary = {"path": str(path), "kind": type(src).__name__, "episodes": n, "frames": frames}
+    if last is not None:
+        summary |= {
+            "fps": last.fps,
+            "cameras": list(last.camera_keys),
+            "state_dim": int(last.state.shape[1]),
+            "action_dim": int(last.action.shape[1]),
+        }
+    return summary
+
+
+def _dataset_line(s: dict) -> str:
+    if not s["episodes"]:
+        return f"{s['path']}: no episodes"
+    return (
+        f"{s['path']}: {s['kind']}, {s['episodes']} episodes, {s['frames']} frames at {s['fps']:g} fps, cameras "
+        f"{', '.join(s['cameras'])}, state {s['state_dim']}, action {s['action_dim']}; "
+        "read directly, no mapping needed"
     )
 
 

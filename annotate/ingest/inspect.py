@@ -72,6 +72,68 @@ class InspectReport:
         return render_mapping(self.proposal, header, self.proposal_notes) if self.proposal else ""
 
 
+TABLE_COLUMNS = ("topic", "type", "count", "rate Hz", "first s", "last s", "notes")
+
+
+def table_lines(report: InspectReport) -> list[str]:
+    """The topic table as plain text: a header and one line per topic, columns padded to their longest cell
+    and never wrapped or cut (so `grep TOPIC` finds a topic's whole row whatever the terminal width); the
+    free-text notes column comes last."""
+    rows = [
+        (
+            t.topic,
+            t.msgtype,
+            str(t.count),
+            f"{t.rate_hz:.2f}" if t.rate_hz else "-",
+            f"{t.first_s:.3f}" if t.first_s is not None else "-",
+            f"{t.last_s:.3f}" if t.last_s is not None else "-",
+            f"cannot decode: {t.problem}" if t.problem else t.detail,
+        )
+        for t in report.topics
+    ]
+    rows = [tuple(" ".join(c.split()) for c in r) for r in rows]  # a newline in a detail would split a row
+    widths = [max(len(r[i]) for r in [TABLE_COLUMNS, *rows]) for i in range(len(TABLE_COLUMNS))]
+    numeric = {2, 3, 4, 5}
+
+    def line(cells) -> str:
+        out = [
+            c.rjust(w) if i in numeric else c.ljust(w)
+            for i, (c, w) in enumerate(zip(cells, widths, strict=True))
+        ]
+        return "  ".join(out).rstrip()
+
+    return [line(TABLE_COLUMNS), line(["-" * w for w in widths]), *(line(r) for r in rows)]
+
+
+def report_json(report: InspectReport) -> dict:
+    """The report for scripts (`sam3d ingest inspect --json`): one entry per topic, the notes and the
+    proposed mapping as its TOML text (null when no camera topic was found)."""
+    return {
+        "path": str(report.path),
+        "files": report.files,
+        "start_ns": report.start_ns,
+        "end_ns": report.end_ns,
+        "duration_s": report.duration_s,
+        "message_count": report.message_count,
+        "topics": [
+            {
+                "topic": t.topic,
+                "type": t.msgtype,
+                "encoding": t.encoding,
+                "count": t.count,
+                "rate_hz": t.rate_hz,
+                "first_s": t.first_s,
+                "last_s": t.last_s,
+                "problem": t.problem,
+                "detail": t.detail,
+            }
+            for t in report.topics
+        ],
+        "notes": list(report.notes),
+        "proposed_mapping": report.mapping_text() or None,
+    }
+
+
 def inspect_path(path: str | Path, progress=None) -> InspectReport:
     """Inspect a bag, MCAP file or a folder of them (the folder's files are read as one recording)."""
     path = Path(path)

@@ -64,6 +64,7 @@ def test_probe_features_are_the_tokens_the_training_pass_aligns(probe_case):
     """The prefix-only pass the probe uses gives the same layer-m image tokens as pi0's joint training forward,
     where `PI0AlignPolicy` computes its alignment loss."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.policies.pi0.modeling_pi0 import PI0Policy
 
     from sam3d.train.eval.policy import load_policy
 
@@ -82,8 +83,8 @@ def test_probe_features_are_the_tokens_the_training_pass_aligns(probe_case):
     )
     chunk = policy.config.chunk_size
     batch["action"] = batch["action"][:, None].expand(-1, chunk, -1)  # the prefix does not see the actions
-    with torch.no_grad():
-        policy.forward(batch)
+    with torch.no_grad():  # pi0's own training forward (this batch carries no alignment targets)
+        PI0Policy.forward(policy, batch)
     hook.remove()
     joint = seen[0][:, : 2 * 256].unflatten(1, (2, 256))
     torch.testing.assert_close(image, joint, atol=2e-5, rtol=1e-4)

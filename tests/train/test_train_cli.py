@@ -117,9 +117,10 @@ def test_bad_input_exits_2_with_a_clear_message(tmp_path, sample_store):
 
 @pytest.mark.slow
 def test_ddp_under_torchrun_resumes_exactly(sample_store, tmp_path):
-    """Two CPU processes (gloo): 2 steps + resume to 3 == 3 straight, each rank keeping its own noise."""
+    """Two CPU processes (gloo): 2 steps + resume to 3 == 3 straight, each rank keeping its own noise. The
+    batch is global, as openpi's: --batch-size 4 is 2 per process, and 3 cannot be shared (exit 2)."""
 
-    def torchrun(out, steps, *extra):
+    def torchrun(out, steps, *extra, batch="4", check=True):
         cmd = [
             sys.executable,
             "-m",
@@ -136,13 +137,20 @@ def test_ddp_under_torchrun_resumes_exactly(sample_store, tmp_path):
             "--steps",
             str(steps),
             "--batch-size",
-            "2",
+            batch,
             *extra,
         ]
         env = os.environ | {"OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1"}
         proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+        if not check:
+            return proc
         assert proc.returncode == 0, proc.stderr[-3000:]
         return [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+
+    odd = torchrun(tmp_path / "odd", 1, batch="3", check=False)
+    # Each process exits 2 with the reason; torchrun itself reports the failed ranks (and exits 1).
+    assert proc_failed_with(odd, 2) and "--batch-size 3 is the global batch" in odd.stderr
+    assert not (tmp_path / "odd").exists()
 
     straight = torchrun(tmp_path / "a", 3)
     torchrun(tmp_path / "b", 2)
@@ -158,3 +166,13 @@ def test_ddp_under_torchrun_resumes_exactly(sample_store, tmp_path):
     ).is_file()
     resolved = json.loads((tmp_path / "b" / "train_config.json").read_text())
     assert resolved["world_size"] == 2 and resolved["effective_batch_size"] == 4
+    assert resolved["batch_size"] == 4 and resolved["batch_size_per_process"] == 2
+    data = json.loads(
+        (tmp_path / "b" / "checkpoints" / "last" / "training_state" / "data_state.json").read_text()
+    )
+    assert data["batch_size_per_process"] == 2
+
+
+def proc_failed_with(proc, code: int) -> bool:
+    """torchrun's failure summary lists each failed rank's own exit code."""
+    return proc.returncode != 0 and f"exitcode  : {code}" in proc.stderr

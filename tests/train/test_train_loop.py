@@ -53,7 +53,16 @@ def test_align_loss_falls_and_every_output_is_written(aligned_run):
         assert (ckpt / "training_state" / f).is_file(), f
     data = json.loads((ckpt / "training_state" / "data_state.json").read_text())
     # 120 frames / batch 4 = 30 batches per epoch: 50 steps end in epoch 1, 20 batches in.
-    assert data == {"step": 50, "micro_batches": 50, "epoch": 1, "batch_in_epoch": 20, "world_size": 1}
+    assert data == {
+        "step": 50,
+        "micro_batches": 50,
+        "epoch": 1,
+        "batch_in_epoch": 20,
+        "world_size": 1,
+        "batch_size_per_process": 4,
+    }
+    assert resolved["batch_size"] == 4 and resolved["batch_size_per_process"] == 4
+    assert resolved["store"]["episodes"] == [0, 1, 2, 3] and resolved["store"]["episodes_left_out"] == []
     assert not list((aligned_run / "checkpoints").glob("*.tmp"))
 
 

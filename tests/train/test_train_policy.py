@@ -160,6 +160,22 @@ def test_missing_camera_and_frames_without_target_contribute_nothing(make_align_
     assert policy._captured is None
 
 
+def test_a_batch_never_joined_is_refused_unless_alpha_is_zero(make_align_config, make_batch):
+    """Without `observation.align.*` a policy that is to align would train the action loss alone, silently:
+    it refuses, naming `align_store`; `align_alpha = 0` (the baseline) trains on it."""
+    from sam3d.train.policy.modeling_pi0_align import UnjoinedBatchError
+
+    torch.manual_seed(0)
+    cfg = make_align_config()
+    policy = PI0AlignPolicy(cfg).train()
+    bare = make_batch(cfg, targets=False)
+    with pytest.raises(UnjoinedBatchError, match=r"--policy\.align_store=DIR"):
+        policy(bare)
+    policy.config.align_alpha = 0.0
+    loss, info = policy(bare)
+    assert info["align_loss"] == 0.0 and loss.item() == pytest.approx(info["flow_loss"])
+
+
 @pytest.fixture(scope="module")
 def plain_tiny_checkpoint(tmp_path_factory, make_align_config):
     """A tiny plain pi0 (lerobot's PI0Policy) saved with save_pretrained."""

@@ -81,6 +81,13 @@ def libero_cmd(
         min=0,
         help="Rollout videos per suite (first trial of the first N tasks).",
     ),
+    workers: int = typer.Option(
+        LiberoEvalConfig.workers,
+        "--workers",
+        min=1,
+        help="Simulator processes, each with its own env (about 3 GB each); the policy is batched over "
+        "them. The results are those of --workers 1.",
+    ),
     device: Device = LiberoEvalConfig.device,
     label: Label = LiberoEvalConfig.label,
 ) -> None:

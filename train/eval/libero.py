@@ -5,30 +5,29 @@ from the benchmark's fixed initial state i; 10 no-op wait steps for the objects 
 queried every 5 steps (the first 5 actions of each predicted chunk are executed); at most 220 / 280 / 300 /
 520 policy steps (spatial / object / goal / long); success when the task's goal predicate holds. Cameras
 render at 256 px; images are rotated 180 degrees into the datasets' orientation and pi0 resizes them to 224.
-Environment seed 7 on every reset, so an episode's outcome does not depend on which episodes ran before.
+Environment seed 7 on every reset, and the policy's flow noise drawn from a generator seeded by the trial, so
+an episode's outcome does not depend on which episodes ran before or beside it: `workers` simulator
+processes (`libero_workers.py`) give exactly the results of one.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import time
+from collections import Counter
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
-
-import numpy as np
+from typing import Any
 
 from sam3d.schemas.fileio import atomic_write
 from sam3d.train.eval import libero_env as le
+from sam3d.train.eval.libero_workers import Job, Policy, run_episodes
 from sam3d.train.eval.results import EpisodeJournal, EpisodeResult, libero_table, summarise
 
 FULL_TRIALS = 50
 FULL_TASKS = 10
-
-
-class Policy(Protocol):
-    def reset(self) -> None: ...
-    def act(self, obs: dict[str, Any], instruction: str) -> np.ndarray: ...
 
 
 @dataclass(frozen=True)
@@ -45,6 +44,7 @@ class LiberoEvalConfig:
     seed: int = le.SEED
     resolution: int = le.ENV_RESOLUTION
     label: str = "ours (this run)"
+    workers: int = 1  # simulator processes; the results do not depend on it (not in `settings`)
     progress: bool = True
     extra: dict[str, Any] = field(default_factory=dict)
 
@@ -65,6 +65,7 @@ class LiberoEvalConfig:
             "replan_steps": self.replan_steps,
             "num_steps_wait": le.NUM_STEPS_WAIT,
             "seed": self.seed,
+            "policy_noise": "per trial",  # seeded by (seed, suite, task, trial); before: torch's global RNG
             "resolution": self.resolution,
             "full_protocol": full,
         }
@@ -84,18 +85,17 @@ def _weights_digest(policy: Path) -> str | None:
     return h.hexdigest()
 
 
-def run(cfg: LiberoEvalConfig, policy: Policy | None = None) -> dict[str, Any]:
+def run(
+    cfg: LiberoEvalConfig,
+    policy: Policy | None = None,
+    on_episode: Callable[[EpisodeResult, tuple[float, float, float]], None] | None = None,
+) -> dict[str, Any]:
     """Evaluate; writes `episodes.jsonl`, `results.json`, `table.md` and `videos/` under `cfg.out`; returns the
-    results dict. `policy` defaults to the checkpoint `cfg.policy` loaded through lerobot."""
+    results dict. `policy` defaults to the checkpoint `cfg.policy` loaded through lerobot. `on_episode(result,
+    (start, reset_done, end))` sees each episode of this run as it finishes (monotonic times)."""
     le.prepare_libero()
-    if policy is None:
-        from sam3d.train.eval.policy import LerobotRunner, load_policy
-
-        policy = LerobotRunner(*load_policy(cfg.policy, cfg.device, n_action_steps=cfg.replan_steps))
-    cfg.out.mkdir(parents=True, exist_ok=True)
-    # The policy's own input size (pi0 resizes the 256 px renders to it: 224 for pi0).
-    settings = cfg.settings() | {"input_size": getattr(policy, "input_size", None)}
-    journal = EpisodeJournal(cfg.out / "episodes.jsonl", settings)
+    if cfg.workers < 1:
+        raise ValueError(f"--workers {cfg.workers}: at least 1")
     plan: dict[str, list[le.TaskSpec]] = {}
     for suite in cfg.suites:
         tasks = le.suite_tasks(suite)
@@ -110,6 +110,16 @@ def run(cfg: LiberoEvalConfig, policy: Policy | None = None) -> dict[str, Any]:
                 f"{suite} task {short[0].task_id} has {short[0].n_init_states} initial states; "
                 f"--trials {cfg.trials} is more"
             )
+    if policy is None:
+        from sam3d.train.eval.policy import LerobotRunner, load_policy
+
+        policy = LerobotRunner(*load_policy(cfg.policy, cfg.device, n_action_steps=cfg.replan_steps))
+    # Everything above can refuse the run; only now is --out written (bad input leaves no folder). A journal
+    # of other settings is refused before anything in the folder changes.
+    # The policy's own input size (pi0 resizes the 256 px renders to it: 224 for pi0).
+    settings = cfg.settings() | {"input_size": getattr(policy, "input_size", None)}
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    journal = EpisodeJournal(cfg.out / "episodes.jsonl", settings)
     table_tasks = {s: [(t.task_id, t.name, t.instruction) for t in ts] for s, ts in plan.items()}
     total = sum(len(ts) for ts in plan.values()) * cfg.trials
 
@@ -119,81 +129,77 @@ def run(cfg: LiberoEvalConfig, policy: Policy | None = None) -> dict[str, Any]:
         atomic_write(cfg.out / "table.md", libero_table(results, cfg.label))
         return results
 
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+    # The protocol's order: suite by suite, task by task, trial by trial (workers take the next one free).
+    jobs = []
+    for suite, tasks in plan.items():
+        steps = cfg.max_steps or le.MAX_STEPS[suite]
+        for rank, task in enumerate(tasks):
+            for i in range(cfg.trials):
+                if (suite, task.task_id, i) in journal.done:
+                    continue
+                video = cfg.out / "videos" / f"{suite}_task{task.task_id:02d}_trial{i:02d}.mp4"
+                record = rank < cfg.videos and i == 0
+                jobs.append(
+                    Job(
+                        suite,
+                        task.task_id,
+                        task.instruction,
+                        i,
+                        steps,
+                        cfg.seed,
+                        cfg.resolution,
+                        video if record else None,
+                    )
+                )
+    left = Counter((j.suite, j.task_id) for j in jobs)
+
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
 
     progress = Progress(
         TextColumn("[bold]{task.description}"),
         BarColumn(),
         MofNCompleteColumn(),
-        TextColumn("success {task.fields[rate]}"),
-        TimeRemainingColumn(),
+        TextColumn(
+            "success {task.fields[rate]}  {task.fields[speed]} ep/min  ETA (all suites) {task.fields[eta]}"
+        ),
         disable=not cfg.progress,
     )
+    began = time.monotonic()
+    finished = 0
+
+    def on_start(job: Job) -> None:
+        progress.update(bar, description=f"{job.suite} task {job.task_id} trial {job.init_state}")
+
+    def on_done(res: EpisodeResult, span: tuple[float, float, float]) -> None:
+        nonlocal finished
+        journal.append(res)
+        finished += 1
+        per_min = 60 * finished / max(time.monotonic() - began, 1e-9)
+        done = [r for r in journal.done.values() if r.suite == res.suite]
+        progress.update(
+            bar,
+            advance=1,
+            rate=f"{100 * sum(r.success for r in done) / len(done):.1f}%",
+            speed=f"{per_min:.2f}",
+            eta=_hms(60 * (total - len(journal.done)) / per_min),
+        )
+        left[(res.suite, res.task_id)] -= 1
+        if not left[(res.suite, res.task_id)]:
+            write_outputs()  # after every task, as its last trial lands
+        if on_episode is not None:
+            on_episode(res, span)
+
     with progress:
-        bar = progress.add_task("LIBERO", total=total, completed=len(journal.done), rate="-")
-        for suite, tasks in plan.items():
-            steps = cfg.max_steps or le.MAX_STEPS[suite]
-            for rank, task in enumerate(tasks):
-                todo = [i for i in range(cfg.trials) if (suite, task.task_id, i) not in journal.done]
-                if not todo:
-                    continue
-                env = le.make_task_env(suite, task.task_id, cfg.resolution, episode_length=steps)
-                try:
-                    for i in todo:
-                        progress.update(bar, description=f"{suite} task {task.task_id} trial {i}")
-                        video = cfg.out / "videos" / f"{suite}_task{task.task_id:02d}_trial{i:02d}.mp4"
-                        record = rank < cfg.videos and i == 0
-                        res = rollout(env, policy, task, i, steps, cfg.seed, video if record else None)
-                        journal.append(res)
-                        done = [r for r in journal.done.values() if r.suite == suite]
-                        progress.update(
-                            bar, advance=1, rate=f"{100 * sum(r.success for r in done) / len(done):.1f}%"
-                        )
-                finally:
-                    env.close()
-                write_outputs()
+        bar = progress.add_task(
+            "LIBERO", total=total, completed=len(journal.done), rate="-", speed="-", eta="-"
+        )
+        run_episodes(jobs, policy, cfg.workers, on_start=on_start, on_done=on_done)
     return write_outputs()
 
 
-def rollout(
-    env,
-    policy: Policy,
-    task: le.TaskSpec,
-    init_state: int,
-    max_steps: int,
-    seed: int,
-    video: Path | None = None,
-) -> EpisodeResult:
-    """One episode from fixed initial state `init_state`; the env's reset already ran the wait steps."""
-    obs = le.reset_to(env, init_state, seed)
-    policy.reset()
-    frames = [_video_frame(obs)] if video else None
-    success, t = False, 0
-    while t < max_steps:
-        action = np.asarray(policy.act(obs, task.instruction), dtype=np.float32)
-        obs, _, terminated, _, info = env.step(action)
-        t += 1
-        if frames is not None:
-            frames.append(_video_frame(obs))
-        if terminated:  # the goal predicate holds (or robosuite's 1000-step horizon, never reached here)
-            success = bool(info.get("is_success"))
-            break
-    rel = None
-    if video and frames:
-        from lerobot.utils.io_utils import write_video
-
-        video.parent.mkdir(parents=True, exist_ok=True)
-        tmp = video.with_name(f".{video.stem}.tmp.mp4")
-        write_video(tmp, frames, fps=20)  # LIBERO's control rate
-        tmp.replace(video)
-        rel = f"videos/{video.name}"
-    return EpisodeResult(task.suite, task.task_id, init_state, success, t, task.instruction, rel)
-
-
-def _video_frame(obs: dict[str, Any]) -> np.ndarray:
-    """Agent view and wrist view side by side, upright (the datasets' orientation)."""
-    px = obs["pixels"]
-    return np.concatenate([le.dataset_view(px[k]) for k in le.CAMERAS.values() if k in px], axis=1)
+def _hms(seconds: float) -> str:
+    s = int(round(seconds))
+    return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}"
 
 
 def config_dict(cfg: LiberoEvalConfig) -> dict[str, Any]:

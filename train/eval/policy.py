@@ -136,12 +136,14 @@ def _is_tied(policy, key: str, stored: set[str]) -> bool:
 
 
 class LerobotRunner:
-    """Wraps a lerobot policy for a single LIBERO env: numpy observation in, one 7-D action out.
+    """Wraps a lerobot policy for LIBERO envs: numpy observations in, action chunks out, batched over envs.
 
     The chain is lerobot-eval's: `preprocess_observation` -> `LiberoProcessorStep` (180-degree flip to the
     datasets' orientation, 8-D state) -> the policy's preprocessor (resize to 224 with pad inside pi0,
-    normalise, tokenise) -> `select_action` (its action queue executes `n_action_steps` of each chunk) ->
-    postprocessor (unnormalise)."""
+    normalise, tokenise) -> `predict_action_chunk` -> its first `n_action_steps` actions (what `select_action`'s
+    queue would execute before asking again) -> postprocessor (unnormalise). The flow noise of each query is
+    drawn from the caller's per-episode generator, so an episode's actions do not depend on which other
+    episodes share its batch or ran before it."""
 
     def __init__(self, policy, preprocessor, postprocessor, action_dim: int = 7):
         from lerobot.envs.configs import LiberoEnv as LiberoEnvConfig
@@ -153,30 +155,36 @@ class LerobotRunner:
             int(policy.config.image_resolution[0]) if hasattr(policy.config, "image_resolution") else None
         )
 
-    def reset(self) -> None:
-        self.policy.reset()
-
-    def act(self, obs: dict[str, Any], instruction: str) -> np.ndarray:
+    def act_chunks(
+        self, observations: list[dict[str, Any]], instructions: list[str], rngs: list[np.random.Generator]
+    ) -> list[np.ndarray]:
+        """One query for B envs -> B arrays (n_action_steps, 7) of actions to execute in order."""
         import torch
         from lerobot.envs.utils import preprocess_observation
 
-        batch = preprocess_observation(_batched(obs))
-        batch["task"] = [instruction]
+        cfg = self.policy.config
+        batch = preprocess_observation(_stacked(observations))
+        batch["task"] = list(instructions)
         batch = self.pre(self.env_pre(batch))
+        noise = np.stack(
+            [r.standard_normal((cfg.chunk_size, cfg.max_action_dim), dtype=np.float32) for r in rngs]
+        )
+        device = next(self.policy.parameters()).device
         with torch.inference_mode():
-            action = self.policy.select_action(batch)
-        action = self.env_post({"action": self.post(action)})["action"]
-        a = action.detach().float().cpu().numpy().reshape(-1)
-        if a.shape[0] < self.action_dim:
+            chunk = self.policy.predict_action_chunk(batch, noise=torch.from_numpy(noise).to(device))
+        chunk = chunk[:, : cfg.n_action_steps]
+        actions = self.env_post({"action": self.post(chunk)})["action"]
+        a = actions.detach().float().cpu().numpy()
+        if a.shape[-1] < self.action_dim:
             raise CheckpointError(
-                f"the policy outputs {a.shape[0]}-D actions; LIBERO needs {self.action_dim}"
+                f"the policy outputs {a.shape[-1]}-D actions; LIBERO needs {self.action_dim}"
             )
-        return a[: self.action_dim]
+        return [row[:, : self.action_dim] for row in a]
 
 
-def _batched(obs: Any) -> Any:
-    """Add a batch axis of 1 to every array leaf (lerobot's env pipeline expects vector-env batches)."""
-    if isinstance(obs, dict):
-        return {k: _batched(v) for k, v in obs.items()}
-    arr = np.asarray(obs)
-    return arr[None]
+def _stacked(observations: list[Any]) -> Any:
+    """B observations -> one with a leading batch axis on every array leaf (a vector env's batch)."""
+    first = observations[0]
+    if isinstance(first, dict):
+        return {k: _stacked([o[k] for o in observations]) for k in first}
+    return np.stack([np.asarray(o) for o in observations])

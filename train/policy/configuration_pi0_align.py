@@ -4,6 +4,10 @@ A lerobot plugin policy: importing this module registers the config under `type 
 factory finds `PI0AlignPolicy` in the sibling `modeling_pi0_align` and `make_pi0_align_pre_post_processors`
 in `processor_pi0_align` by naming convention, so `lerobot-train --policy.type=pi0_align` also works.
 
+`align_alpha = 0` is the documented way to train the baseline (plain pi0's loss, no targets needed). With
+`align_alpha > 0` every training batch must carry the joined targets: `sam3d train` joins them in its
+DataLoader, `lerobot-train` through `align_store` (a processor step of this policy's preprocessor).
+
 The training loss is `L = L_action + align_alpha * L_align` (composed in `PI0AlignPolicy.forward`), with
 `L_align = train.losses.masked_normalized_mse` over the target object's tokens:
 
@@ -49,6 +53,13 @@ class PI0AlignConfig(PI0Config):
     tokenizer_name: str = PALIGEMMA_TOKENIZER
     # Set for a tiny pi0 (tests, demo): the sizes lerobot's pi0 cannot express in its own config.
     tiny: TinyPi0Spec | None = None
+    # The feature store whose targets `lerobot-train` joins into each batch (a processor step keyed by the
+    # batch's `index`); checked against the policy and the dataset before step 1. `sam3d train` joins in its
+    # DataLoader instead and leaves this None. Unset with align_alpha > 0, training refuses to start.
+    align_store: str | None = None
+    # How the store is checked before step 1: "full" (every file's sha256 against the journal) or "quick"
+    # (files present, sizes and headers readable; no hashing).
+    align_verify: str = "full"
 
     def __post_init__(self):
         super().__post_init__()
@@ -58,6 +69,8 @@ class PI0AlignConfig(PI0Config):
             raise ValueError(f"align_reduction must be 'sum' or 'mean', got {self.align_reduction!r}")
         if self.align_alpha < 0:
             raise ValueError(f"align_alpha must be >= 0, got {self.align_alpha}")
+        if self.align_verify not in ("full", "quick"):
+            raise ValueError(f"align_verify must be 'full' or 'quick', got {self.align_verify!r}")
         if self.image_resolution[0] % 14:
             raise ValueError(
                 f"image_resolution {self.image_resolution} must be a multiple of SigLIP's patch 14"

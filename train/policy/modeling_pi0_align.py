@@ -8,11 +8,18 @@ checkpointing (recomputation), and also at inference. It is therefore armed only
 `forward` and keeps the first capture. At inference nothing of this runs: `select_action` and
 `predict_action_chunk` are pi0's own, and the projector is ignored (and dropped by `sam3d export`).
 
-Batch keys (joined by `sam3d.train.data.TargetJoin`; named `observation.*` so lerobot's preprocessor keeps them):
-`observation.align.mask` `B V L` bool, the target object's tokens per aligned camera (V = len(align_cameras),
-store order); `observation.align.tokens` `K D_T`, K = mask.sum(), in `mask.nonzero()` order. A batch
-without them trains the action loss alone. Cameras missing from the batch (lerobot pads them with -1 images
-and a False mask) and frames whose mask is empty contribute nothing; an all-empty batch gives 0, not NaN.
+Batch keys (joined by `sam3d.train.data.TargetJoin` in `sam3d train`'s DataLoader, or by the preprocessor's
+`AlignTargetJoinStep` under `lerobot-train --policy.align_store=DIR`; named `observation.*` so lerobot's
+preprocessor keeps them): `observation.align.mask` `B V L` bool, the target object's tokens per aligned camera
+(V = len(align_cameras), store order); `observation.align.tokens` `K D_T`, K = mask.sum(), in
+`mask.nonzero()` order. With `align_alpha > 0` a batch without them is refused (`UnjoinedBatchError`, naming
+`align_store`): it would train the action loss alone without a word. Cameras missing from the batch (lerobot
+pads them with -1 images and a False mask) and frames whose mask is empty contribute nothing; an all-empty
+joined batch gives 0, not NaN. `align_alpha = 0` trains plain pi0 and needs no targets.
+
+Built by lerobot's `make_policy` (which passes the dataset's metadata) with `align_store` set, the policy
+first checks the store against its journal and against itself and the dataset (`sam3d.train.data.
+prepare_store`), before the model is built and before step 1.
 """
 
 from __future__ import annotations
@@ -47,6 +54,18 @@ class WeightsMismatchError(UserError, ValueError):
     """A checkpoint does not hold exactly the weights the policy needs (the message lists what differs)."""
 
 
+class UnjoinedBatchError(UserError, ValueError):
+    """A training batch without the alignment targets reached a policy that is to align (align_alpha > 0)."""
+
+
+def unjoined_message(config: PI0AlignConfig) -> str:
+    return (
+        f"this pi0_align batch has no alignment targets ({ALIGN_MASK}, {ALIGN_TOKENS}), but align_alpha is "
+        f"{config.align_alpha}: under lerobot-train pass --policy.align_store=DIR (the feature store written "
+        "by `sam3d annotate`) so the preprocessor joins them, or --policy.align_alpha=0 to train plain pi0"
+    )
+
+
 def make_projector(d_student: int, hidden: int, d_teacher: int) -> nn.Sequential:
     """LayerNorm -> Linear -> GELU -> Linear (Spatial Forcing's, Xavier-uniform weights and zero biases)."""
     proj = nn.Sequential(
@@ -62,7 +81,12 @@ class PI0AlignPolicy(PI0Policy):
     config_class = PI0AlignConfig
     name = "pi0_align"
 
-    def __init__(self, config: PI0AlignConfig, **kwargs):
+    def __init__(self, config: PI0AlignConfig, dataset_meta=None, **kwargs):
+        if config.align_store and dataset_meta is not None:
+            # Built for training by lerobot's factory: the store must verify and fit before anything heavy.
+            from sam3d.train.data import prepare_store
+
+            prepare_store(config.align_store, config, dataset_meta, verify=config.align_verify)
         # A tiny config needs lerobot's hard-coded sizes swapped while pi0 is built (train/tiny.py).
         with tiny_pi0(config.tiny) if config.tiny is not None else nullcontext():
             super().__init__(config, **kwargs)
@@ -104,6 +128,8 @@ class PI0AlignPolicy(PI0Policy):
                 f"the layer-{self.config.align_layer} hook did not fire in the training forward"
             )
         if ALIGN_MASK not in batch:
+            if self.config.align_alpha > 0:
+                raise UnjoinedBatchError(unjoined_message(self.config))
             return flow, flow.new_zeros(()), info
         return flow, self.align_loss(hidden, batch), info
 
@@ -154,7 +180,13 @@ class PI0AlignPolicy(PI0Policy):
             config = PreTrainedConfig.from_pretrained(path, **kwargs)
         if not isinstance(config, PI0AlignConfig):
             raise WeightsMismatchError(f"{path}: a '{config.type}' checkpoint, not 'pi0_align'")
-        policy = cls(config)
+        dataset_meta = kwargs.get("dataset_meta")
+        policy = cls(config, dataset_meta=dataset_meta)
+        if dataset_meta is not None:
+            # lerobot-train's `--policy.pretrained_path`: base pi0 weights (or a pi0_align run) to train from;
+            # only the projector and pi0's unused heads may be missing, as `sam3d train --init`.
+            load_weights(policy, path, allow_missing=BASE_INIT_MAY_MISS, fix_keys=True)
+            return policy
         load_weights(policy, path)
         policy.eval()
         return policy

@@ -87,10 +87,11 @@ def tiny_libero_policy(tmp_path_factory, libero_store) -> Path:
 
 
 class SpyRunner:
-    """The real `LerobotRunner`, recording what passes through it (observations, actions, chunk predictions)."""
+    """The real `LerobotRunner`, recording what passes through it (observations, action chunks, queries)."""
 
     def __init__(self, runner):
-        self.runner, self.observations, self.actions, self.chunks = runner, [], [], 0
+        self.runner, self.observations, self.actions, self.chunks, self.batches = runner, [], [], 0, []
+        self._episodes = {}
         self.input_size = runner.input_size
         predict = runner.policy.predict_action_chunk
 
@@ -98,21 +99,31 @@ class SpyRunner:
             self.chunks += 1
             return predict(batch, **kw)
 
-        runner.policy.predict_action_chunk = counted  # select_action calls it when its action queue is empty
+        runner.policy.predict_action_chunk = counted
 
-    def reset(self) -> None:
-        self.runner.reset()
+    def act_chunks(self, observations, instructions, rngs):
+        self.observations += observations
+        self.batches.append(len(observations))
+        chunks = self.runner.act_chunks(observations, instructions, rngs)
+        self.actions += [a for c in chunks for a in c]
+        for obs, rng, chunk in zip(observations, rngs, chunks, strict=True):
+            # One generator per episode (kept alive here, so its id is not reused).
+            self._episodes.setdefault(id(rng), (rng, obs, []))[2].append(chunk)
+        return chunks
 
-    def act(self, obs, instruction):
-        self.observations.append(obs)
-        action = self.runner.act(obs, instruction)
-        self.actions.append(action)
-        return action
+    def episodes(self) -> dict[bytes, np.ndarray]:
+        """Each episode's actions, keyed by its first observation's robot state (its initial state)."""
+        from sam3d.train.eval import libero_env as le
+
+        return {
+            le.robot_state(obs).tobytes(): np.concatenate(chunks)
+            for _, obs, chunks in self._episodes.values()
+        }
 
 
 @pytest.fixture(scope="session")
 def libero_eval_run(tmp_path_factory, tiny_libero_policy):
-    """`sam3d eval libero`'s `run` on libero_spatial task 0, 1 trial of 7 policy steps, with the tiny policy
+    """`sam3d eval libero`'s `run` on libero_spatial task 0, 2 trials of 7 policy steps, with the tiny policy
     loaded from its checkpoint: (config, results, spy)."""
     from sam3d.train.eval.libero import LiberoEvalConfig, run
     from sam3d.train.eval.policy import LerobotRunner, load_policy
@@ -122,7 +133,7 @@ def libero_eval_run(tmp_path_factory, tiny_libero_policy):
         policy=tiny_libero_policy,
         out=out,
         suites=(LIBERO_SUITE,),
-        trials=1,
+        trials=2,
         tasks=(LIBERO_TASK,),
         max_steps=7,
         videos=1,

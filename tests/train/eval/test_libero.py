@@ -55,9 +55,11 @@ def test_eval_runs_a_real_libero_task_and_writes_json_table_video(libero_eval_ru
     on_disk = json.loads((out / "results.json").read_text())
     assert on_disk == results
     suite = on_disk["suites"][LIBERO_SUITE]
-    assert suite["trials"] == 1 and len(suite["tasks"]) == 1
+    assert len(suite["tasks"]) == 1
     ep = suite["tasks"][0]["episodes"][0]
-    assert ep["init_state"] == 0 and (ep["steps"] == 7 or ep["success"]) and len(spy.actions) == ep["steps"]
+    assert suite["trials"] == 2 and [e["init_state"] for e in suite["tasks"][0]["episodes"]] == [0, 1]
+    assert ep["init_state"] == 0 and (ep["steps"] == 7 or ep["success"])
+    assert len(spy.actions) == 5 * spy.chunks >= ep["steps"]
     assert on_disk["settings"]["full_protocol"] is False and on_disk["settings"]["replan_steps"] == 5
     assert on_disk["settings"]["input_size"] == 224
     assert len(on_disk["settings"]["policy_sha256"]) == 64
@@ -76,24 +78,49 @@ def test_eval_runs_a_real_libero_task_and_writes_json_table_video(libero_eval_ru
     assert (out / "episodes.jsonl").read_text() == journal_before and len(spy.observations) == n_obs
 
 
+def test_two_workers_give_the_results_of_one(libero_eval_run, tmp_path):
+    """`--workers 2`: two simulator processes, the policy batched over them in this process. Same per-trial
+    results and the same actions for each trial as `--workers 1` (same initial state, seed and noise rule);
+    the journal, table and video as with one worker."""
+    from dataclasses import replace
+
+    from sam3d.train.eval.libero import run
+    from sam3d.train.eval.policy import LerobotRunner, load_policy
+
+    cfg1, results1, spy1 = libero_eval_run
+    cfg2 = replace(cfg1, out=tmp_path / "eval", workers=2)
+    spy2 = type(spy1)(LerobotRunner(*load_policy(cfg1.policy, "cpu", n_action_steps=cfg1.replan_steps)))
+    results2 = run(cfg2, policy=spy2)
+    assert results2 == results1  # per trial: success, steps, video name; the settings; the table's numbers
+    assert (cfg2.out / "table.md").read_text() == (cfg1.out / "table.md").read_text()
+    lines = lambda p: sorted((p / "episodes.jsonl").read_text().splitlines())  # noqa: E731
+    assert lines(cfg2.out) == lines(cfg1.out)
+    assert (cfg2.out / results2["suites"][LIBERO_SUITE]["tasks"][0]["episodes"][0]["video"]).stat().st_size
+    first, second = spy1.episodes(), spy2.episodes()
+    assert len(first) == 2 and first.keys() == second.keys()  # the same two initial states
+    for key, actions in first.items():
+        np.testing.assert_allclose(second[key], actions, rtol=1e-5, atol=1e-6)
+    assert max(spy2.batches) <= 2 and sum(spy2.batches) == sum(spy1.batches)
+
+
 def test_lerobot_runner_feeds_the_policy_what_it_was_trained_on(libero_eval_run):
     """The eval chain's batch for the policy: 8-D state from the sim's robot state, both cameras flipped into
     the datasets' orientation; one predicted chunk serves 5 steps (openpi's replanning)."""
     from lerobot.envs.utils import preprocess_observation
 
     from sam3d.train.eval import libero_env as le
-    from sam3d.train.eval.policy import _batched
+    from sam3d.train.eval.policy import _stacked
 
     _, _, spy = libero_eval_run
     obs = spy.observations[0]
-    batch = spy.runner.env_pre(preprocess_observation(_batched(obs)) | {"task": ["x"]})
+    batch = spy.runner.env_pre(preprocess_observation(_stacked([obs])) | {"task": ["x"]})
     np.testing.assert_allclose(
         batch["observation.state"][0].numpy(), le.robot_state(obs), rtol=1e-5, atol=1e-6
     )
     for key in ("image", "image2"):
         img = batch[f"observation.images.{key}"][0].permute(1, 2, 0).numpy()
         np.testing.assert_allclose(img, le.dataset_view(obs["pixels"][key]) / 255.0, atol=1e-6)
-    assert spy.chunks == 2  # 7 steps: a chunk at step 1, the next at step 6
+    assert spy.chunks == 4 and spy.batches == [1, 1, 1, 1]  # per trial of 7 steps: a chunk at step 1 and 6
     assert all(a.shape == (7,) and np.isfinite(a).all() for a in spy.actions)
     assert not np.array_equal(spy.actions[0], spy.actions[5])
 

@@ -1,0 +1,306 @@
+"""The simulator side of `sam3d eval libero`: episodes played in one or N LIBERO envs, the policy batched.
+
+One episode is the generator `play_episode`: it yields an observation whenever it needs actions, is sent the
+next `replan_steps` actions, and returns the episode's result. `--workers 1` plays it in this process
+(`LocalWorker`); `--workers N` in N spawned processes (`ProcessWorker`), each with its own env, talking
+to this process over a pipe. `run_episodes` hands out the episodes and, each time some workers wait for
+actions, queries the policy once for all of them (lerobot's vectorised eval batches its envs the same way;
+openpi runs a policy server for several clients). An episode's outcome depends only on the episode: the env
+is reset to the trial's fixed initial state with the same seed, and the policy's flow noise comes from a
+generator seeded by the trial (`episode_rng`), so N workers give the results of one.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import multiprocessing
+import os
+import time
+import traceback
+import zlib
+from collections.abc import Callable, Generator
+from dataclasses import dataclass
+from multiprocessing.connection import wait
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from sam3d.train.eval import libero_env as le
+from sam3d.train.eval.results import EpisodeResult
+
+
+class Policy(Protocol):
+    def act_chunks(
+        self, observations: list[dict[str, Any]], instructions: list[str], rngs: list[np.random.Generator]
+    ) -> list[np.ndarray]:
+        """B observations -> B arrays (n, 7): the actions each env executes before it asks again."""
+        ...
+
+
+@dataclass(frozen=True)
+class Job:
+    """One episode: trial `init_state` of a task (trial i starts from the task's fixed initial state i)."""
+
+    suite: str
+    task_id: int
+    instruction: str
+    init_state: int
+    max_steps: int
+    seed: int
+    resolution: int
+    video: Path | None = None  # where to write its video; the journal names it `videos/<name>`
+
+    def env_key(self) -> tuple[str, int, int, int]:
+        return (self.suite, self.task_id, self.max_steps, self.resolution)
+
+
+def episode_rng(job: Job) -> np.random.Generator:
+    """The policy noise of one trial: the same stream whatever ran before it or beside it."""
+    return np.random.default_rng([job.seed, zlib.crc32(job.suite.encode()), job.task_id, job.init_state])
+
+
+def play_episode(env: Any, job: Job) -> Generator[dict[str, Any], np.ndarray, EpisodeResult]:
+    """Reset to the trial's initial state (the env's reset runs the wait steps), then step the actions sent
+    in until the goal predicate holds or `max_steps` policy steps have run."""
+    obs = le.reset_to(env, job.init_state, job.seed)
+    frames = [_video_frame(obs)] if job.video else None
+    success, terminated, t = False, False, 0
+    while t < job.max_steps and not terminated:
+        actions = yield obs
+        if len(actions) == 0:
+            raise ValueError("the policy returned an empty action chunk")
+        for action in actions:
+            obs, _, terminated, _, info = env.step(np.asarray(action, dtype=np.float32))
+            t += 1
+            if frames is not None:
+                frames.append(_video_frame(obs))
+            if terminated:  # the goal predicate holds (or robosuite's 1000-step horizon, never reached here)
+                success = bool(info.get("is_success"))
+                break
+            if t >= job.max_steps:
+                break
+    rel = None
+    if job.video is not None and frames:
+        from lerobot.utils.io_utils import write_video
+
+        job.video.parent.mkdir(parents=True, exist_ok=True)
+        tmp = job.video.with_name(f".{job.video.stem}.tmp.mp4")
+        write_video(tmp, frames, fps=20)  # LIBERO's control rate
+        tmp.replace(job.video)
+        rel = f"videos/{job.video.name}"
+    return EpisodeResult(job.suite, job.task_id, job.init_state, success, t, job.instruction, rel)
+
+
+def _video_frame(obs: dict[str, Any]) -> np.ndarray:
+    """Agent view and wrist view side by side, upright (the datasets' orientation)."""
+    px = obs["pixels"]
+    return np.concatenate([le.dataset_view(px[k]) for k in le.CAMERAS.values() if k in px], axis=1)
+
+
+def _make_env(job: Job) -> Any:
+    return le.make_task_env(job.suite, job.task_id, job.resolution, episode_length=job.max_steps)
+
+
+class LocalWorker:
+    """`--workers 1`: the env lives in this process and each message is ready as soon as it is asked for."""
+
+    def __init__(self) -> None:
+        self.env: Any = None
+        self.key: tuple | None = None
+        self.job: Job | None = None
+        self._episode: Generator | None = None
+        self._message: tuple | None = None
+        self._t0 = self._t1 = 0.0
+
+    def start(self, job: Job) -> None:
+        if job.env_key() != self.key:
+            self.close()
+            self.env, self.key = _make_env(job), job.env_key()
+        self.job, self._t0 = job, time.monotonic()
+        self._episode = play_episode(self.env, job)
+        self._advance(None)
+        self._t1 = time.monotonic()
+
+    def act(self, actions: np.ndarray) -> None:
+        self._advance(actions)
+
+    def _advance(self, actions: np.ndarray | None) -> None:
+        try:
+            obs = next(self._episode) if actions is None else self._episode.send(actions)
+            self._message = ("obs", obs)
+        except StopIteration as stop:
+            self._message = ("done", stop.value, (self._t0, self._t1, time.monotonic()))
+
+    def receive(self) -> tuple:
+        message, self._message = self._message, None
+        return message
+
+    def close(self) -> None:
+        if self.env is not None:
+            self.env.close()
+            self.env, self.key = None, None
+
+
+WORKER_THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "LP_NUM_THREADS")
+
+
+class ProcessWorker:
+    """`--workers N`: one spawned process that owns one env (remade when the task changes)."""
+
+    def __init__(self, ctx, index: int) -> None:
+        self.index = index
+        self.conn, child = ctx.Pipe()
+        # spawn, not fork: the main process holds torch's thread pools and possibly a CUDA context.
+        self.proc = ctx.Process(target=_serve, args=(child,), name=f"libero-worker-{index}", daemon=True)
+        # The simulator is single-threaded: N workers on few cores must not each start a pool of threads
+        # per core (BLAS, OpenMP, Mesa's llvmpipe rasteriser). A spawned child reads these while it imports
+        # numpy and MuJoCo, before any of its own code runs, so they are set here, around the spawn.
+        saved = {var: os.environ.get(var) for var in WORKER_THREAD_VARS}
+        for var in WORKER_THREAD_VARS:
+            os.environ.setdefault(var, "1")
+        try:
+            self.proc.start()
+        finally:
+            for var, value in saved.items():
+                if value is None:
+                    os.environ.pop(var, None)
+                else:
+                    os.environ[var] = value
+        child.close()
+        self.key: tuple | None = None
+        self.job: Job | None = None
+
+    def start(self, job: Job) -> None:
+        self.job, self.key = job, job.env_key()
+        self.conn.send(("episode", job))
+
+    def act(self, actions: np.ndarray) -> None:
+        self.conn.send(("actions", actions))
+
+    def receive(self) -> tuple:
+        try:
+            message = self.conn.recv()
+        except EOFError:
+            self.proc.join(5)
+            raise RuntimeError(
+                f"LIBERO worker {self.index} died (exit code {self.proc.exitcode}) during {_job_name(self.job)}"
+            ) from None
+        if message[0] == "error":
+            raise RuntimeError(f"LIBERO worker {self.index} failed on {_job_name(self.job)}:\n{message[1]}")
+        return message
+
+    def close(self) -> None:
+        if self.proc.is_alive():
+            with contextlib.suppress(BrokenPipeError, OSError):
+                self.conn.send(("close", None))
+            self.proc.join(30)
+        if self.proc.is_alive():
+            self.proc.terminate()
+            self.proc.join(5)
+        self.conn.close()
+
+
+def _job_name(job: Job | None) -> str:
+    return "start-up" if job is None else f"{job.suite} task {job.task_id} trial {job.init_state}"
+
+
+def _serve(conn) -> None:
+    """A worker process: play the episodes it is sent, asking for actions over `conn`."""
+    env, key = None, None
+    try:
+        while True:
+            kind, job = conn.recv()
+            if kind == "close":
+                return
+            if job.env_key() != key:
+                if env is not None:
+                    env.close()
+                env, key = _make_env(job), job.env_key()
+            t0 = time.monotonic()
+            episode, actions, t1 = play_episode(env, job), None, None
+            while True:
+                try:
+                    obs = next(episode) if actions is None else episode.send(actions)
+                except StopIteration as stop:
+                    conn.send(("done", stop.value, (t0, t1, time.monotonic())))
+                    break
+                t1 = t1 or time.monotonic()
+                conn.send(("obs", obs))
+                kind, actions = conn.recv()
+                if kind == "close":
+                    return
+    except (EOFError, KeyboardInterrupt):  # the main process is gone, or Ctrl-C reached the process group
+        pass
+    except BaseException:
+        with contextlib.suppress(BrokenPipeError, OSError):
+            conn.send(("error", traceback.format_exc()))
+    finally:
+        if env is not None:
+            env.close()
+
+
+def _next_job(pending: list[Job], key: tuple | None) -> Job:
+    """The first pending episode of the task whose env the worker already has, else the first one."""
+    for i, job in enumerate(pending):
+        if job.env_key() == key:
+            return pending.pop(i)
+    return pending.pop(0)
+
+
+def run_episodes(
+    jobs: list[Job],
+    policy: Policy,
+    workers: int,
+    on_start: Callable[[Job], None] = lambda job: None,
+    on_done: Callable[[EpisodeResult, tuple[float, float, float]], None] = lambda result, span: None,
+) -> None:
+    """Play `jobs` on `workers` envs. `on_done(result, (start, reset_done, end))` runs in this process for
+    each finished episode, in the order they finish (monotonic-clock times, shared by the processes: the
+    reset's start and end, the last step's end)."""
+    pending = list(jobs)
+    if not pending:
+        return
+    if workers == 1:
+        pool: list = [LocalWorker()]
+    else:
+        ctx = multiprocessing.get_context("spawn")
+        pool = []
+    rngs: dict[int, np.random.Generator] = {}
+    busy: list = []
+    try:
+        if workers > 1:
+            pool = [ProcessWorker(ctx, i) for i in range(min(workers, len(pending)))]
+        while pending or busy:
+            for w in pool:
+                if w not in busy and pending:
+                    job = _next_job(pending, w.key)
+                    rngs[id(w)] = episode_rng(job)
+                    on_start(job)
+                    w.start(job)
+                    busy.append(w)
+            if workers == 1:
+                ready = list(busy)
+            else:
+                by_conn = {w.conn: w for w in busy}
+                ready = [by_conn[c] for c in wait(list(by_conn))]
+            waiting = []
+            for w in ready:
+                message = w.receive()
+                if message[0] == "done":
+                    busy.remove(w)
+                    on_done(message[1], message[2])
+                else:
+                    waiting.append((w, message[1]))
+            if waiting:
+                # One policy query for every env that waits now (the others are mid-chunk or resetting).
+                chunks = policy.act_chunks(
+                    [obs for _, obs in waiting],
+                    [w.job.instruction for w, _ in waiting],
+                    [rngs[id(w)] for w, _ in waiting],
+                )
+                for (w, _), chunk in zip(waiting, chunks, strict=True):
+                    w.act(np.asarray(chunk, dtype=np.float32))
+    finally:
+        for w in pool:
+            w.close()
