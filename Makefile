@@ -13,8 +13,10 @@ export HF_HUB_OFFLINE ?= 1
 export TOKENIZERS_PARALLELISM ?= false
 DEMO_DIR ?= demo_out
 PYTEST_ARGS ?=
+# pytest-xdist processes for `make test` (2: this project's reference machine has 2 cores; 0: in-process).
+TEST_WORKERS ?= 2
 
-.PHONY: help install test test-all lint format bench demo reproduce-libero clean
+.PHONY: help install test test-all lint format bench bench-real demo reproduce-libero clean
 
 help:  ## list the targets
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  make %-18s %s\n", $$1, $$2}'
@@ -29,11 +31,11 @@ $(STAMP): pyproject.toml constraints.txt
 
 install: $(STAMP)  ## make the venv (Python 3.12) and install the package editable with the dev and libero extras
 
-test: install  ## run the test suite (slow/gpu tiers skipped with a reason)
-	$(PY) -m pytest -q $(PYTEST_ARGS)
+test: install  ## run the test suite (slow/gpu tiers skipped with a reason), on TEST_WORKERS processes
+	$(PY) -m pytest -q -n $(TEST_WORKERS) $(PYTEST_ARGS)
 
 test-all: install  ## also run the slow tier (long CPU runs)
-	$(PY) -m pytest -q --run-slow $(PYTEST_ARGS)
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --run-slow $(PYTEST_ARGS)
 
 lint: install  ## ruff check + format check
 	$(PY) -m ruff check .
@@ -43,8 +45,11 @@ format: install  ## ruff autofix + format
 	$(PY) -m ruff check --fix .
 	$(PY) -m ruff format .
 
-bench: install  ## run every benchmark in benchmarks/ (prints BENCH lines)
-	@set -e; for b in benchmarks/*.py; do echo "== $$b"; $(PY) $$b; done
+bench: install  ## run every benchmark in benchmarks/ but the real-size one (prints BENCH lines)
+	@set -e; for b in $(filter-out benchmarks/real_size.py,$(wildcard benchmarks/*.py)); do echo "== $$b"; $(PY) $$b; done
+
+bench-real: install  ## real-size models through the real code paths (benchmarks/real_size.py; a GPU, or hours on a CPU)
+	$(PY) benchmarks/real_size.py
 
 demo: install  ## annotate and train on the bundled sample with tiny models (a few minutes on a CPU)
 	$(PY) -m sam3d.demo --out $(DEMO_DIR)

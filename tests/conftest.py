@@ -26,8 +26,24 @@ def pytest_addoption(parser):
     parser.addoption("--run-slow", action="store_true", help="run tests marked slow (long CPU runs)")
 
 
+# Modules that hold the default tier's longest tests (a minute or more on 2 cores). They run first, so that
+# under `pytest -n 2` (make test) no worker is left with one long test at the end while the other idles.
+LONG_MODULES = (
+    "tests/train/test_probe.py",
+    "tests/test_samples_so101.py",
+    "tests/train/test_train_export.py",
+    "tests/train/eval/test_libero.py",
+    "tests/annotate/pipeline/test_kill_resume.py",
+    "tests/test_store_compat.py",
+    "tests/annotate/pipeline/test_demo.py",
+)
+
+
 def pytest_collection_modifyitems(config, items):
     import torch
+
+    rank = {m: i for i, m in enumerate(LONG_MODULES)}
+    items.sort(key=lambda item: rank.get(item.nodeid.split("::")[0], len(LONG_MODULES)))  # stable
 
     skip_slow = pytest.mark.skip(reason="slow tier: long CPU run; use --run-slow (make test-all)")
     skip_gpu = pytest.mark.skip(reason="gpu tier: needs a CUDA GPU, none present")
