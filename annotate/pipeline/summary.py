@@ -142,8 +142,7 @@ def format_summary(s: dict[str, Any]) -> str:
     lines = [
         f"episodes {s['episodes']}/{s['episodes_planned']}  frames {s['frames']}  camera-frames {s['camera_frames']}  "
         f"without target {s['frames_without_target']}  small object {s.get('frames_small_object', 0)}  "
-        "mean mask area "
-        + ("-" if s["mean_mask_area"] is None else f"{100 * s['mean_mask_area']:.2f} %"),
+        "mean mask area " + ("-" if s["mean_mask_area"] is None else f"{100 * s['mean_mask_area']:.2f} %"),
         "calls  " + "  ".join(f"{k} {v}" for k, v in s["calls"].items()),
         "seconds  " + "  ".join(f"{k} {v:.2f}" for k, v in sec.items()),
         f"store {s['store_bytes'] / 1e6:.2f} MB, {s['object_tokens']} object tokens; this run annotated "
