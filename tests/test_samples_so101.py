@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import pyarrow.parquet as pq
 import pytest
 from typer.testing import CliRunner
 
@@ -41,6 +42,12 @@ def test_so101_needs_an_instruction_then_annotates_with_one(shared_samples, tmp_
     record = json.loads(next((a / "subtasks").rglob("episode_000004.json")).read_text())
     assert record["instruction"] == INSTRUCTION and record["source_instruction"] == "pick and place"
     assert [(s["target"], s["destination"]) for s in record["subtasks"]] == [("cube", "box")]
+    # The defaults give SAM 3D's own view of the object, recorded as such, and every detected object tokens.
+    teacher = json.loads((a / "manifest.json").read_text())["teacher"]
+    assert (teacher["input_mode"], teacher["inputs"], teacher["projection"]) == ("crop", "image", True)
+    rows = pq.read_table(next((a / "frames").rglob("*.parquet")), columns=["has_target", "token_mask"])
+    has, bits = rows.column("has_target").to_pylist(), rows.column("token_mask").to_pylist()
+    assert any(has) and all(any(b) for h, b in zip(has, bits, strict=True) if h)
 
     task_map = tmp_path / "tasks.toml"
     task_map.write_text(f'[tasks]\n"pick and place" = "{INSTRUCTION}"\n')

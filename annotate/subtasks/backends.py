@@ -235,13 +235,18 @@ class LocalCausalLMBackend:
         return "\n\n".join(parts) + "\n\nAssistant:"
 
     def complete(self, messages: list[dict[str, str]], schema: dict[str, Any], attempt: int) -> Completion:
-        import torch
-
         model, tok = self._load()
         prompt = self.render(messages)
         # A chat template already contains the special tokens it needs.
         enc = tok(prompt, return_tensors="pt", add_special_tokens=not getattr(tok, "chat_template", None))
-        enc = {k: v.to(model.device) for k, v in enc.items()}
+        return self._generate(model, tok, enc, prompt, attempt, "local model")
+
+    def _generate(self, model: Any, tok: Any, enc: Any, prompt: str, attempt: int, what: str) -> Completion:
+        """Generate from the encoded prompt: greedy on attempt 1, seeded sampling after (a retry can then
+        produce a different answer)."""
+        import torch
+
+        enc = {k: v.to(model.device) if hasattr(v, "to") else v for k, v in enc.items()}
         pad = tok.pad_token_id if tok.pad_token_id is not None else tok.eos_token_id
         gen_kwargs: dict[str, Any] = {"max_new_tokens": self.max_new_tokens, "pad_token_id": pad}
         if attempt <= 1:
@@ -253,7 +258,7 @@ class LocalCausalLMBackend:
             with torch.inference_mode():
                 out = model.generate(**enc, **gen_kwargs)
         except Exception as e:  # noqa: BLE001 - any generation failure is this backend's failure
-            raise BackendError(f"local model {self.path}: generation failed: {type(e).__name__}: {e}") from e
+            raise BackendError(f"{what} {self.path}: generation failed: {type(e).__name__}: {e}") from e
         new = out[0, enc["input_ids"].shape[1] :]
         text = tok.decode(new, skip_special_tokens=True)
         return Completion(text, prompt=prompt, new_tokens=int(new.shape[0]))

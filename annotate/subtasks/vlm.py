@@ -15,12 +15,11 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
 
-from sam3d.annotate.subtasks.backends import BackendError, Completion
+from sam3d.annotate.subtasks.backends import BackendError, Completion, LocalCausalLMBackend
 from sam3d.annotate.subtasks.contact_sheet import (
     Keyframes,
     SheetConfig,
@@ -204,37 +203,12 @@ def is_vision_model(path: str | Path) -> bool:
 
 
 @dataclass(frozen=True)
-class LocalVisionBackend:
+class LocalVisionBackend(LocalCausalLMBackend):
     """A transformers image-text-to-text model and its processor loaded from a local folder (no hub).
 
     OpenAI-format messages are turned into the processor's chat format (`image_url` data URLs decoded to
-    images, in order); attempt 1 decodes greedily, later attempts sample (seeded)."""
-
-    path: Path
-    max_new_tokens: int = 512
-    device: str = "cpu"
-    dtype: str = "auto"
-    seed: int = 0
-    kind: str = field(default="local", init=False)
-    _loaded: dict[str, Any] = field(default_factory=dict, init=False, repr=False, compare=False)
-    _lock: threading.Lock = field(default_factory=threading.Lock, init=False, repr=False, compare=False)
-
-    def __getstate__(self) -> dict[str, Any]:
-        return {k: v for k, v in self.__dict__.items() if k not in ("_loaded", "_lock")}
-
-    def __setstate__(self, state: dict[str, Any]) -> None:
-        for k, v in state.items():
-            object.__setattr__(self, k, v)
-        object.__setattr__(self, "_loaded", {})
-        object.__setattr__(self, "_lock", threading.Lock())
-
-    @property
-    def model(self) -> str:
-        return str(Path(self.path).resolve())
-
-    @property
-    def label(self) -> str:
-        return f"local:{self.path}"
+    images, in order); attempt 1 decodes greedily, later attempts sample (seeded). The fields, pickling
+    and generation are the text backend's."""
 
     def _load(self) -> tuple[Any, Any]:
         with self._lock:
@@ -269,29 +243,10 @@ class LocalVisionBackend:
         return proc.apply_chat_template(chat, tokenize=False, add_generation_prompt=True), images
 
     def complete(self, messages: list[dict[str, Any]], schema: dict[str, Any], attempt: int) -> Completion:
-        import torch
-
         model, proc = self._load()
         prompt, images = self.render(messages)
         enc = proc(text=[prompt], images=images or None, return_tensors="pt")
-        enc = {k: v.to(model.device) if hasattr(v, "to") else v for k, v in enc.items()}
-        tok = getattr(proc, "tokenizer", proc)
-        pad = tok.pad_token_id if tok.pad_token_id is not None else tok.eos_token_id
-        gen: dict[str, Any] = {"max_new_tokens": self.max_new_tokens, "pad_token_id": pad}
-        if attempt <= 1:
-            gen["do_sample"] = False
-        else:
-            gen.update(do_sample=True, temperature=0.7, top_p=0.95)
-            torch.manual_seed(self.seed + attempt)
-        try:
-            with torch.inference_mode():
-                out = model.generate(**enc, **gen)
-        except Exception as e:  # noqa: BLE001 - any generation failure is this backend's failure
-            raise BackendError(f"local VLM {self.path}: generation failed: {type(e).__name__}: {e}") from e
-        new = out[0, enc["input_ids"].shape[1] :]
-        return Completion(
-            tok.decode(new, skip_special_tokens=True), prompt=prompt, new_tokens=int(new.shape[0])
-        )
+        return self._generate(model, getattr(proc, "tokenizer", proc), enc, prompt, attempt, "local VLM")
 
 
 def load_local_vlm(path: str | Path, device: str = "cpu", dtype: str = "auto") -> tuple[Any, Any]:

@@ -11,10 +11,12 @@ import pytest
 FRONT, WRIST = "observation.images.front", "observation.images.wrist"
 
 
-@pytest.fixture(scope="session", autouse=True)
+@pytest.fixture(scope="module", autouse=True)
 def one_intra_op_thread():
     """Tiny models on a shared 2-core machine: one intra-op thread costs about a third of the CPU time of two
-    (OpenMP workers spin between the many small ops) and is faster in wall time too. Restored afterwards."""
+    (OpenMP workers spin between the many small ops) and is faster in wall time too. Restored after each
+    module: under `pytest -n 2` a worker runs other areas' tests after these, and a store annotated on one
+    thread need not match, byte for byte, one annotated on two (the kill/resume test compares them)."""
     import torch
 
     before = torch.get_num_threads()
