@@ -98,8 +98,10 @@ def test_two_workers_give_the_results_of_one(libero_eval_run, tmp_path):
     assert (cfg2.out / results2["suites"][LIBERO_SUITE]["tasks"][0]["episodes"][0]["video"]).stat().st_size
     first, second = spy1.episodes(), spy2.episodes()
     assert len(first) == 2 and first.keys() == second.keys()  # the same two initial states
+    # The actions agree to float noise, not bit for bit: the policy's batch of two sums in another order than
+    # its batch of one, and the closed loop carries that 1e-7 through the simulator (measured: up to 1.5e-5).
     for key, actions in first.items():
-        np.testing.assert_allclose(second[key], actions, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(second[key], actions, rtol=1e-3, atol=1e-4)
     assert max(spy2.batches) <= 2 and sum(spy2.batches) == sum(spy1.batches)
 
 
