@@ -223,7 +223,11 @@ class Teacher:
         channels, ImageNet normalisation of both."""
         size = self.arch.img_size
         with_mask = batch.shape[-1] == 4
-        images, masks = [], []
+        # Normalised straight into the batch tensors, frame by frame: one allocation per batch, no
+        # `torch.cat` copy and no whole-batch temporaries (the same float32 operations, so the same bits).
+        n = len(windows)
+        img = torch.empty(n, 3, size, size, device=self.device)
+        msk = torch.empty(n, 3, size, size, device=self.device) if with_mask else None
         for i, win in enumerate(windows):
             h, w = shapes[i]
             x = batch[i, :h, :w].permute(2, 0, 1)  # C H W uint8
@@ -234,16 +238,13 @@ class Teacher:
                 canvas[:, fy1 - win.y0 : fy2 - win.y0, fx1 - win.x0 : fx2 - win.x0] = x[:, fy1:fy2, fx1:fx2]
             rgb = canvas[None, :3].float() / 255.0
             # Antialiasing only changes a downscale; upscaling with it gives plain bilinear weights, slower.
-            images.append(
-                F.interpolate(
-                    rgb, size=(size, size), mode="bilinear", align_corners=False, antialias=win.side > size
-                )
+            resized = F.interpolate(
+                rgb, size=(size, size), mode="bilinear", align_corners=False, antialias=win.side > size
             )
+            torch.sub(resized, self._mean, out=img[i : i + 1]).div_(self._std)
             if with_mask:
                 m = F.interpolate(canvas[None, 3:].float(), size=(size, size), mode="nearest")
-                masks.append(m.expand(-1, 3, -1, -1))
-        img = (torch.cat(images) - self._mean) / self._std
-        msk = (torch.cat(masks) - self._mean) / self._std if with_mask else None
+                torch.sub(m.expand(-1, 3, -1, -1), self._mean, out=msk[i : i + 1]).div_(self._std)
         return img, msk
 
     def preprocess(self, frame: np.ndarray, window: Window) -> torch.Tensor:
