@@ -167,7 +167,7 @@ def make_task_env(
     prepare_libero()
     from lerobot.envs.libero import LiberoEnv, _get_suite
 
-    return LiberoEnv(
+    env = LiberoEnv(
         task_suite=_get_suite(suite),
         task_id=task_id,
         task_suite_name=suite,
@@ -181,6 +181,14 @@ def make_task_env(
         num_steps_wait=NUM_STEPS_WAIT,
         control_freq=20,
     )
+    # lerobot builds the simulator (LIBERO's OffScreenRenderEnv, its model, renderer and a first reset) lazily,
+    # inside the first `reset`. Built here instead, the one-off cost is paid where the env is made, and every
+    # episode's time is the episode's own (the eval's per-episode figures and ETA). The same calls run in
+    # the same order, so the episodes are unchanged.
+    ensure = getattr(env, "_ensure_env", None)
+    if ensure is not None:
+        ensure()
+    return env
 
 
 def reset_to(env: Any, init_state: int, seed: int = SEED) -> dict:
