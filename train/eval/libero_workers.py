@@ -13,8 +13,10 @@ generator seeded by the trial (`episode_rng`), so N workers give the results of 
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import multiprocessing
 import os
+import sys
 import time
 import traceback
 import zlib
@@ -99,7 +101,30 @@ def _video_frame(obs: dict[str, Any]) -> np.ndarray:
 
 
 def _make_env(job: Job) -> Any:
+    keep_freed_memory()
     return le.make_task_env(job.suite, job.task_id, job.resolution, episode_length=job.max_steps)
+
+
+# glibc's mallopt parameters (malloc.h) and the values the simulator's process runs with.
+_M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_THRESHOLD = -1, -2, -3
+MALLOC_SETTINGS = {_M_MMAP_THRESHOLD: 256 << 20, _M_TRIM_THRESHOLD: 512 << 20, _M_TOP_PAD: 64 << 20}
+
+
+def keep_freed_memory() -> None:
+    """Let glibc keep freed memory for reuse in the process that owns a LIBERO env (glibc only; elsewhere a
+    no-op). LIBERO's hard reset rebuilds and recompiles the MuJoCo model and its renderer every episode; with
+    glibc's default thresholds those buffers are mmapped and unmapped each time, so every reset faults in, and
+    the kernel zeroes, the same hundreds of MB again. Measured on 4 episodes of libero_spatial task 0 in one
+    process: 1.74 M minor page faults and 6.7 s of system time with the defaults, 1.09 M and 4.1 s with these
+    settings, an episode 9.2 s -> 7.8 s. The process keeps up to 512 MB of freed heap instead of returning it."""
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):
+        return
+    for param, value in MALLOC_SETTINGS.items():
+        mallopt(ctypes.c_int(param), ctypes.c_int(value))
 
 
 class LocalWorker:
