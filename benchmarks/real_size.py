@@ -8,11 +8,14 @@ project's own loading code; each part runs the entry point a user runs:
   a LeRobot v3 dataset written by lerobot: 2 episodes x 8 frames, two 256 px cameras. Then `sam3d verify`,
   which must exit 0. Prints seconds per camera-frame per stage.
 - `train`: one pi0_align forward + backward at pi0's real size (Gemma 2B + Gemma 300M expert + SigLIP
-  So400m, 3.3 B parameters) with lerobot's bf16 weights (`dtype=bfloat16`), gradient checkpointing, batch
-  1, three camera slots (the third empty, as `pi0_libero`), on a store with D_T = 1024; no optimiser (its
-  fp32 state would not fit in 24 GB). Asserts the layer-12 capture (`B x 768 x 2048` image tokens before the
-  gather), a finite alignment loss, and that the alignment loss's gradients reach the vision tower and not
-  the Gemma layers above 12. The weights are saved as a lerobot-train checkpoint (`sam3d train`'s layout).
+  So400m; 4.03 B parameters as lerobot builds it, 3.61 B of them bf16) with lerobot's bf16 weights
+  (`dtype=bfloat16`), gradient checkpointing, batch 1, three camera slots (the third empty, as `pi0_libero`),
+  on a store with D_T = 1024; no optimiser (its fp32 state would not fit in 24 GB). Asserts the layer-12
+  capture (`B x 768 x 2048` image tokens before the gather), a finite alignment loss, and that the alignment
+  loss's gradients reach the vision tower and not the Gemma layers above 12. The weights are saved as a
+  lerobot-train checkpoint (`sam3d train`'s layout). The arithmetic (`--compute`): bf16 autocast on a GPU;
+  on a CPU the bf16 weights and their gradients stay bf16 but each module computes with a transient fp32 copy
+  (`fp32_compute`), since this CPU has no bf16 arithmetic (AVX2 only: its bf16 matmul runs at 1/85 of fp32).
 - `export`: `sam3d export` (subprocess) of that checkpoint.
 - `reload`: a fresh process that imports no project module (checked as tests/train/test_train_cli.py
   checks the training process) loads the export with plain `PI0Policy.from_pretrained`, its processors with
@@ -22,10 +25,11 @@ project's own loading code; each part runs the entry point a user runs:
 
 Each part runs in its own process (so its peak RSS is its own) and prints one line
 `BENCH real_size_<part>_ran=1 target=>=1 PASS|FAIL  <seconds> s, peak RSS <GB> GB, ...`.
-Expected wall time: on the 2-core shared CPU here the real-size parts do not finish (hours: the CPU has no
-bf16 arithmetic, measured 85x slower than fp32, and fp32 weights + gradients of 3.3 B parameters do not fit in
-24 GB); on one GPU (`--device cuda`) an estimated 10 minutes, not measured yet. Peak RSS: annotate 7.9 GB
-(measured), train about 14 GB (pi0 is built in fp32 before lerobot casts it to bf16), reload and eval the same.
+Expected wall time on this 2-core CPU (measured, `--device cpu`): annotate about 20-30 min, train 8 min
+(build 3 min, forward 46 s, backward 154 s), export 0.5 min, reload 4 min, eval 4 min: about 45 min in all.
+Peak RSS: annotate 8.5 GB, train 18.5 GB, export 9.1 GB, reload 20.1 GB, eval 22.3 GB (the reload and eval
+build pi0 in fp32, 16 GB, then read the 8.9 GB export). On one GPU (`--device cuda`) an estimated 10
+minutes, not measured yet.
 `--part` runs one or several parts (comma-separated;
 later parts reuse the earlier parts' outputs under `--work`).
 """
@@ -282,6 +286,46 @@ def train_setup(work: Path, args, **policy_overrides):
     return cfg, policy_cfg, store, ds_meta, pre, post
 
 
+def fp32_compute(model) -> list[tuple]:
+    """Keep `model`'s bf16 weights (and their gradients) in bf16, but compute in float32, by parametrizing
+    every bf16 parameter as `w.float()`: each forward (and each checkpoint recompute) makes a transient fp32
+    copy of one module's weights, and autograd sends the gradient back to the bf16 original. For a CPU
+    without bf16 arithmetic (no AVX512-BF16/AMX: this one's bf16 matmul runs at 1/85 of its fp32 speed).
+    lerobot's pi0 casts activations to `weight.dtype`, so the whole pass runs in float32. Returns what
+    `remove_fp32_compute` undoes before the weights are saved."""
+    import torch
+    import torch.nn as nn
+    from torch.nn.utils import parametrize
+
+    class Upcast(nn.Module):  # the parametrization: float32 copies of the bf16 weights
+        def forward(self, w):
+            return w.float()
+
+    done = []
+    for module in list(model.modules()):
+        for name, param in list(module.named_parameters(recurse=False)):
+            if param.dtype == torch.bfloat16:
+                parametrize.register_parametrization(module, name, Upcast(), unsafe=True)
+                done.append((module, name))
+    return done
+
+
+def weight_of(module, name: str = "weight"):
+    """The parameter itself (the bf16 original when `fp32_compute` parametrized it, not its fp32 copy)."""
+    from torch.nn.utils import parametrize
+
+    if parametrize.is_parametrized(module, name):
+        return getattr(module.parametrizations, name).original
+    return getattr(module, name)
+
+
+def remove_fp32_compute(done: list[tuple]) -> None:
+    from torch.nn.utils import parametrize
+
+    for module, name in done:
+        parametrize.remove_parametrizations(module, name, leave_parametrized=False)
+
+
 def part_train(work: Path, args) -> str:
     import torch
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -300,9 +344,13 @@ def part_train(work: Path, args) -> str:
     policy = PI0AlignPolicy(policy_cfg)
     t_build = time.perf_counter() - t0
     n_params = sum(p.numel() for p in policy.parameters())
+    n_bf16 = sum(p.numel() for p in policy.parameters() if p.dtype == torch.bfloat16)
     log(
-        f"pi0_align: {n_params / 1e9:.2f} B parameters, built in {t_build:.0f} s, peak RSS {peak_rss_gb():.1f} GB"
+        f"pi0_align: {n_params / 1e9:.2f} B parameters ({n_bf16 / 1e9:.2f} B bf16), built in {t_build:.0f} s, "
+        f"peak RSS {peak_rss_gb():.1f} GB"
     )
+    compute = args.compute or ("fp32" if args.device == "cpu" else "bf16")
+    upcast = fp32_compute(policy) if compute == "fp32" else []
     lm = policy.language_model
     m = policy_cfg.align_layer
     width = lm.config.hidden_size
@@ -332,7 +380,7 @@ def part_train(work: Path, args) -> str:
     policy.align_loss = spy
     policy.train()
     t1 = time.perf_counter()
-    with torch.autocast(torch.device(args.device).type, dtype=torch.bfloat16, enabled=cfg.bf16):
+    with torch.autocast(torch.device(args.device).type, dtype=torch.bfloat16, enabled=compute == "bf16"):
         loss, info = policy(batch)
     t_fwd = time.perf_counter() - t1
     probe.remove()
@@ -342,14 +390,14 @@ def part_train(work: Path, args) -> str:
     image_tokens = hidden[:, :n_img]
     assert tuple(image_tokens.shape) == (1, 768, width), tuple(hidden.shape)
     assert hidden.shape[1] == n_img + policy_cfg.tokenizer_max_length, tuple(hidden.shape)
-    assert torch.isfinite(align) and float(align) > 0, float(align)
+    assert torch.isfinite(align) and float(align.detach()) > 0, float(align.detach())
     assert torch.isfinite(loss), float(loss)
 
     # The alignment loss alone: its gradient reaches the vision tower's first weights and Gemma layer 12,
     # and nothing above layer 12 (layers[12:] 0-based, the final norm).
     vision = policy.model.paligemma_with_expert.paligemma.model.vision_tower
-    patch = vision.vision_model.embeddings.patch_embedding.weight
-    layer12 = lm.layers[m - 1].mlp.down_proj.weight
+    patch = weight_of(vision.vision_model.embeddings.patch_embedding)
+    layer12 = weight_of(lm.layers[m - 1].mlp.down_proj)
     above = [p for layer in lm.layers[m:] for p in layer.parameters()] + list(lm.norm.parameters())
     grads = torch.autograd.grad(align, [patch, layer12, *above], retain_graph=True, allow_unused=True)
     assert grads[0] is not None and float(grads[0].abs().sum()) > 0, (
@@ -363,13 +411,14 @@ def part_train(work: Path, args) -> str:
     loss.backward()  # the training step's backward (flow + alpha * align), no optimiser
     t_bwd = time.perf_counter() - t2
     with_grad = sum(p.numel() for p in policy.parameters() if p.grad is not None)
-    assert patch.grad is not None and policy.align_projector[1].weight.grad is not None
+    assert patch.grad is not None and weight_of(policy.align_projector[1]).grad is not None
     log(
         f"forward {t_fwd:.0f} s, backward {t_bwd:.0f} s; flow {info['flow_loss']:.4f}, align {info['align_loss']:.4f}; "
         f"hidden {tuple(hidden.shape)}; gradients on {with_grad / 1e9:.2f} B parameters; "
         f"peak RSS {peak_rss_gb():.1f} GB"
     )
     policy.zero_grad(set_to_none=True)
+    remove_fp32_compute(upcast)  # the bf16 parameters themselves again, as lerobot saves them
     policy.align_loss = align_loss
     del policy.align_loss  # back to the class's method before saving
 
@@ -383,8 +432,9 @@ def part_train(work: Path, args) -> str:
     )  # fmt: skip
     log(f"checkpoint saved in {time.perf_counter() - t3:.0f} s")
     return (
-        f"forward {t_fwd:.0f} s + backward {t_bwd:.0f} s (build {t_build:.0f} s), {n_params / 1e9:.2f} B params bf16, "
-        f"hook {tuple(image_tokens.shape)} image tokens, align loss {float(align):.3f} finite, "
+        f"forward {t_fwd:.0f} s + backward {t_bwd:.0f} s (build {t_build:.0f} s), {n_params / 1e9:.2f} B params "
+        f"({n_bf16 / 1e9:.2f} B bf16), {compute} compute, "
+        f"hook {tuple(image_tokens.shape)} image tokens, align loss {float(align.detach()):.3f} finite, "
         "grads reach vision, none above layer 12"
     )
 
@@ -410,10 +460,11 @@ from lerobot.policies.factory import make_pre_post_processors
 from lerobot.configs import PreTrainedConfig
 from lerobot.policies.pi0 import PI0Policy
 
-export, root, out, device, debug_tiny = sys.argv[1:6]
+export, root, out, device, debug_tiny, dtype = sys.argv[1:7]
 t = time.perf_counter()
 config = PreTrainedConfig.from_pretrained(export)
 config.device = device
+config.dtype = dtype  # lerobot's own field: float32 on a CPU without bf16 arithmetic (the bf16 weights upcast)
 if debug_tiny == "1":  # --debug-tiny only: a tiny export needs lerobot's sizes patched (project code)
     from sam3d.train.tiny import tiny_pi0, tiny_spec_of
     with tiny_pi0(tiny_spec_of(export)):
@@ -445,6 +496,13 @@ json.dump({"shape": list(action.shape), "finite": bool(torch.isfinite(action).al
 """
 
 
+def policy_dtype(args) -> str:
+    """lerobot's `dtype` for the reload and eval processes: the export's bf16 weights, computed in float32 on a
+    CPU (`--compute`)."""
+    compute = args.compute or ("fp32" if args.device == "cpu" else "bf16")
+    return "float32" if compute == "fp32" else "bfloat16"
+
+
 def clean_env() -> dict:
     """The environment of a process that must see nothing of the project (no PYTHONPATH)."""
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONSTARTUP")}
@@ -456,7 +514,7 @@ def part_reload(work: Path, args) -> str:
     out.unlink(missing_ok=True)
     with tempfile.TemporaryDirectory() as cwd:  # outside the repository: '' on sys.path holds nothing of ours
         cmd = [sys.executable, "-c", RELOAD, str(work / "export"), str(ROOT), str(out), args.device]
-        sh([*cmd, str(int(args.debug_tiny))], cwd=Path(cwd), env=clean_env())
+        sh([*cmd, str(int(args.debug_tiny)), policy_dtype(args)], cwd=Path(cwd), env=clean_env())
     r = json.loads(out.read_text())
     assert args.debug_tiny or not r["ours"], f"the reload process imported project modules: {r['ours'][:5]}"
     assert r["shape"] == [1, 7] and r["finite"], r
@@ -485,17 +543,20 @@ with patch:
 """
 
 
-def eval_command(export: Path, out: Path, steps: int, device: str = "cpu") -> list[str]:
+def eval_command(
+    export: Path, out: Path, steps: int, device: str = "cpu", dtype: str = "float32"
+) -> list[str]:
     return [
         f"--policy.path={export}", "--env.type=libero", "--env.task=libero_spatial", "--env.task_ids=[0]",
         f"--env.episode_length={steps}", "--env.observation_height=256", "--env.observation_width=256",
         "--eval.n_episodes=1", "--eval.batch_size=1", "--eval.use_async_envs=false", f"--policy.device={device}",
+        f"--policy.dtype={dtype}",
         f"--output_dir={out}",
     ]  # fmt: skip
 
 
 def run_lerobot_eval(
-    export: Path, out: Path, steps: int, device: str = "cpu", debug_tiny: bool = False
+    export: Path, out: Path, steps: int, device: str = "cpu", debug_tiny: bool = False, dtype: str = "float32"
 ) -> str:
     from sam3d.train.eval.libero_env import prepare_libero
 
@@ -509,17 +570,19 @@ def run_lerobot_eval(
             EVAL,
             str(assets),
             str(int(debug_tiny)),
-            *eval_command(export, out, steps, device),
+            *eval_command(export, out, steps, device, dtype),
         ]
         text = sh(cmd, cwd=Path(cwd), env=env)
-    log("lerobot-eval " + " ".join(eval_command(export, out, steps, device)))
+    log("lerobot-eval " + " ".join(eval_command(export, out, steps, device, dtype)))
     log("\n".join(text.splitlines()[-8:]))
     info = json.loads((out / "eval_info.json").read_text())
     return json.dumps(info.get("overall", info))[:300]
 
 
 def part_eval(work: Path, args) -> str:
-    overall = run_lerobot_eval(work / "export", work / "eval", args.eval_steps, args.device, args.debug_tiny)
+    overall = run_lerobot_eval(
+        work / "export", work / "eval", args.eval_steps, args.device, args.debug_tiny, policy_dtype(args)
+    )
     return f"lerobot-eval libero_spatial task 0, 1 episode x {args.eval_steps} steps: {overall}"
 
 
@@ -562,6 +625,11 @@ def main() -> None:
     p.add_argument("--batch-size", type=int, default=4, help="annotate: frames per model forward")
     p.add_argument("--eval-steps", type=int, default=10, help="lerobot-eval: env steps of the episode")
     p.add_argument("--threads", type=int, default=2, help="torch threads (the machine has 2 cores)")
+    p.add_argument(
+        "--compute", choices=("fp32", "bf16"), default=None,
+        help="train/reload/eval arithmetic over the bf16 weights (default: fp32 on cpu, which has no bf16 "
+        "arithmetic here, bf16 elsewhere)",
+    )  # fmt: skip
     p.add_argument("--paligemma", default="gemma_2b", help=argparse.SUPPRESS)
     p.add_argument("--debug-tiny", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--inner", action="store_true", help=argparse.SUPPRESS)
