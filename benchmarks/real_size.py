@@ -25,11 +25,11 @@ project's own loading code; each part runs the entry point a user runs:
 
 Each part runs in its own process (so its peak RSS is its own) and prints one line
 `BENCH real_size_<part>_ran=1 target=>=1 PASS|FAIL  <seconds> s, peak RSS <GB> GB, ...`.
-Expected wall time on this 2-core CPU (measured, `--device cpu`): annotate about 20-30 min, train 8 min
-(build 3 min, forward 46 s, backward 154 s), export 0.5 min, reload 4 min, eval 4 min: about 45 min in all.
-Peak RSS: annotate 8.5 GB, train 18.5 GB, export 9.1 GB, reload 20.1 GB, eval 22.3 GB (the reload and eval
-build pi0 in fp32, 16 GB, then read the 8.9 GB export). On one GPU (`--device cuda`) an estimated 10
-minutes, not measured yet.
+Expected wall time on this 2-core CPU (measured, `--device cpu`, one invocation): 33 min in all; annotate
+19 min, train 7 min (build 2.5 min, forward 38 s, backward 123 s), export 0.5 min, reload 3 min, eval 4 min.
+Peak RSS (GiB): annotate 8.5, train 17.8, export 9.1, reload 22.8, eval 22.7 (the reload and eval build
+pi0 in fp32, 16 GB, then read the 8.9 GB export whole): it needs a 24 GB machine. On one GPU
+(`--device cuda`) an estimated 10 minutes, not measured yet.
 `--part` runs one or several parts (comma-separated;
 later parts reuse the earlier parts' outputs under `--work`).
 """

@@ -9,8 +9,8 @@ Why real size and not smaller: the smallest pi0 that lerobot 0.6.1's config can 
 2048 while that Gemma is 1024 wide, so its prefix cannot be built (the fast test below pins this; when
 lerobot fixes it, that test fails and the slow test should move to gemma_300m via `--paligemma`).
 
-On this 2-core CPU the four parts took about 16 minutes (train 8, export 0.5, reload 4, eval 4) with a peak
-RSS of 22.3 GB (lerobot-eval building pi0 in fp32 and reading the export): the bf16 weights are computed in
+On this 2-core CPU the four parts took about 14 minutes (train 7, export 0.5, reload 3, eval 4) with a peak
+RSS of 22.8 GiB (lerobot-eval building pi0 in fp32 and reading the export): the bf16 weights are computed in
 fp32 here (`--compute`, the CPU has no bf16 arithmetic). Needs a machine with 24 GB.
 """
 
@@ -61,7 +61,7 @@ def test_which_pi0_lerobot_can_run_a_prefix_for(variant, runs):
             model.embed_prefix(images, masks, tokens, lang_mask)
 
 
-@pytest.mark.slow  # about 16 minutes and 22 GB of RAM on this CPU
+@pytest.mark.slow  # about 14 minutes and 23 GB of RAM on this CPU
 def test_real_pi0_export_reloads_in_plain_lerobot_and_runs_lerobot_eval(tmp_path):
     env = os.environ | {"HF_HUB_OFFLINE": "1"}
     proc = subprocess.run(
