@@ -1,9 +1,10 @@
 """The simulator side of `sam3d eval libero`: episodes played in one or N LIBERO envs, the policy batched.
 
 One episode is the generator `play_episode`: it yields an observation whenever it needs actions, is sent the
-next `replan_steps` actions, and returns the episode's result. `--workers 1` plays it in this process
-(`LocalWorker`); `--workers N` in N spawned processes (`ProcessWorker`), each with its own env, talking
-to this process over a pipe. `run_episodes` hands out the episodes and, each time some workers wait for
+next `replan_steps` actions, and returns the episode's result. `--workers N` plays the episodes in N spawned
+processes (`ProcessWorker`, one for `--workers 1` too), each with its own env, talking to this process over a
+pipe; this process runs the policy only. The simulator's processes are set up for it alike, whatever N:
+glibc's allocator, the garbage collector, and the renderer's threads (the cores shared out). `run_episodes` hands out the episodes and, each time some workers wait for
 actions, queries the policy once for all of them (lerobot's vectorised eval batches its envs the same way;
 openpi runs a policy server for several clients). An episode's outcome depends only on the episode: the env
 is reset to the trial's fixed initial state with the same seed, and the policy's flow noise comes from a
@@ -14,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import gc
 import multiprocessing
 import os
 import sys
@@ -72,8 +74,11 @@ def play_episode(env: Any, job: Job) -> Generator[dict[str, Any], np.ndarray, Ep
         actions = yield obs
         if len(actions) == 0:
             raise ValueError("the policy returned an empty action chunk")
-        for action in actions:
-            obs, _, terminated, _, info = env.step(np.asarray(action, dtype=np.float32))
+        for i, action in enumerate(actions):
+            # Only the observation after a chunk's last action goes to the policy; the others are rendered
+            # for the video alone.
+            observe = frames is not None or (i == len(actions) - 1 and t + 1 < job.max_steps)
+            obs, _, terminated, _, info = le.step(env, np.asarray(action, dtype=np.float32), observe=observe)
             t += 1
             if frames is not None:
                 frames.append(_video_frame(obs))
@@ -102,21 +107,41 @@ def _video_frame(obs: dict[str, Any]) -> np.ndarray:
 
 def _make_env(job: Job) -> Any:
     keep_freed_memory()
+    le.import_simulator()  # its modules are frozen with the rest of what exists before the env
+    collect_once_then_freeze()
     return le.make_task_env(job.suite, job.task_id, job.resolution, episode_length=job.max_steps)
+
+
+def collect_once_then_freeze() -> None:
+    """Collect, then move every object that exists now out of the garbage collector's sight (`gc.freeze`).
+
+    robosuite's hard reset ends in a full `gc.collect()` (`MjSim.free`), which scans every object of the
+    process: about 490 k in a worker that imported lerobot, LIBERO and torch, 0.21 s of each reset here. What
+    exists before an env is made (modules, mostly) lives as long as the worker; frozen, each reset's collection
+    scans the env's own objects only (9 ms). The collection first frees the previous env's garbage, so that is
+    not frozen."""
+    gc.collect()
+    gc.freeze()
 
 
 # glibc's mallopt parameters (malloc.h) and the values the simulator's process runs with.
 _M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_THRESHOLD = -1, -2, -3
 MALLOC_SETTINGS = {_M_MMAP_THRESHOLD: 256 << 20, _M_TRIM_THRESHOLD: 512 << 20, _M_TOP_PAD: 64 << 20}
+# Read by glibc when the worker starts: the blocks it maps (LIBERO's compiled model, 284 MB for libero_spatial)
+# get transparent huge pages where the system allows them on request (`madvise`, Debian's default).
+MALLOC_TUNABLES = "glibc.malloc.hugetlb=1"
 
 
 def keep_freed_memory() -> None:
     """Let glibc keep freed memory for reuse in the process that owns a LIBERO env (glibc only; elsewhere a
-    no-op). LIBERO's hard reset rebuilds and recompiles the MuJoCo model and its renderer every episode; with
-    glibc's default thresholds those buffers are mmapped and unmapped each time, so every reset faults in, and
-    the kernel zeroes, the same hundreds of MB again. Measured on 4 episodes of libero_spatial task 0 in one
-    process: 1.74 M minor page faults and 6.7 s of system time with the defaults, 1.09 M and 4.1 s with these
-    settings, an episode 9.2 s -> 7.8 s. The process keeps up to 512 MB of freed heap instead of returning it."""
+    no-op). LIBERO's hard reset rebuilds and recompiles the MuJoCo model every episode; with glibc's default
+    thresholds its buffers are mmapped and unmapped each time, so every reset faults in, and the kernel zeroes,
+    the same hundreds of MB again. Measured on 4 episodes of libero_spatial task 0 in one process: 1.74 M minor
+    page faults and 6.7 s of system time with the defaults, 1.09 M and 4.1 s with these settings, an episode
+    9.2 s -> 7.8 s. The compiled model itself (284 MB) stays above the threshold, so it is mapped afresh at
+    each reset, on huge pages (`MALLOC_TUNABLES`): 71 k minor faults and 0.2 s of system time per reset with
+    4 kB pages, 0.7 k and 0.04 s with them. Keeping it on the heap instead (no mmap at all) leaves no faults
+    either, but the heap fragments: it grew by one model per reset for the first 4 resets (+1.1 GB)."""
     if not sys.platform.startswith("linux"):
         return
     try:
@@ -127,71 +152,39 @@ def keep_freed_memory() -> None:
         mallopt(ctypes.c_int(param), ctypes.c_int(value))
 
 
-class LocalWorker:
-    """`--workers 1`: the env lives in this process and each message is ready as soon as it is asked for."""
-
-    def __init__(self) -> None:
-        self.env: Any = None
-        self.key: tuple | None = None
-        self.job: Job | None = None
-        self._episode: Generator | None = None
-        self._message: tuple | None = None
-        self._t0 = self._t1 = 0.0
-
-    def start(self, job: Job) -> None:
-        if job.env_key() != self.key:
-            self.close()
-            self.env, self.key = _make_env(job), job.env_key()
-        self.job, self._t0 = job, time.monotonic()
-        self._episode = play_episode(self.env, job)
-        self._advance(None)
-        self._t1 = time.monotonic()
-
-    def act(self, actions: np.ndarray) -> None:
-        self._advance(actions)
-
-    def _advance(self, actions: np.ndarray | None) -> None:
-        try:
-            obs = next(self._episode) if actions is None else self._episode.send(actions)
-            self._message = ("obs", obs)
-        except StopIteration as stop:
-            self._message = ("done", stop.value, (self._t0, self._t1, time.monotonic()))
-
-    def receive(self) -> tuple:
-        message, self._message = self._message, None
-        return message
-
-    def close(self) -> None:
-        if self.env is not None:
-            self.env.close()
-            self.env, self.key = None, None
+WORKER_THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
 
 
-WORKER_THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "LP_NUM_THREADS")
+def worker_environment(workers: int) -> dict[str, str]:
+    """What a worker process's environment adds to this one's (a variable already set is kept).
+
+    The simulator is single-threaded but for Mesa's llvmpipe rasteriser, which starts a thread per core: N
+    workers on few cores must not each start one per core, so each gets its share of the cores (at least
+    one). No BLAS or OpenMP pools either. A spawned child reads these while it imports numpy, MuJoCo and Mesa,
+    before any of its own code runs, so they are set around the spawn."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    env = dict.fromkeys(WORKER_THREAD_VARS, "1")
+    env["LP_NUM_THREADS"] = str(max(1, cores // workers))
+    if sys.platform.startswith("linux"):
+        env["GLIBC_TUNABLES"] = MALLOC_TUNABLES
+    return {k: v for k, v in env.items() if k not in os.environ}
 
 
 class ProcessWorker:
-    """`--workers N`: one spawned process that owns one env (remade when the task changes)."""
+    """One spawned process that owns one env (remade when the task changes)."""
 
-    def __init__(self, ctx, index: int) -> None:
+    def __init__(self, ctx, index: int, workers: int) -> None:
         self.index = index
         self.conn, child = ctx.Pipe()
         # spawn, not fork: the main process holds torch's thread pools and possibly a CUDA context.
         self.proc = ctx.Process(target=_serve, args=(child,), name=f"libero-worker-{index}", daemon=True)
-        # The simulator is single-threaded: N workers on few cores must not each start a pool of threads
-        # per core (BLAS, OpenMP, Mesa's llvmpipe rasteriser). A spawned child reads these while it imports
-        # numpy and MuJoCo, before any of its own code runs, so they are set here, around the spawn.
-        saved = {var: os.environ.get(var) for var in WORKER_THREAD_VARS}
-        for var in WORKER_THREAD_VARS:
-            os.environ.setdefault(var, "1")
+        added = worker_environment(workers)
+        os.environ.update(added)
         try:
             self.proc.start()
         finally:
-            for var, value in saved.items():
-                if value is None:
-                    os.environ.pop(var, None)
-                else:
-                    os.environ[var] = value
+            for var in added:
+                os.environ.pop(var, None)
         child.close()
         self.key: tuple | None = None
         self.job: Job | None = None
@@ -286,16 +279,13 @@ def run_episodes(
     pending = list(jobs)
     if not pending:
         return
-    if workers == 1:
-        pool: list = [LocalWorker()]
-    else:
-        ctx = multiprocessing.get_context("spawn")
-        pool = []
+    ctx = multiprocessing.get_context("spawn")
+    pool: list[ProcessWorker] = []
     rngs: dict[int, np.random.Generator] = {}
-    busy: list = []
+    busy: list[ProcessWorker] = []
     try:
-        if workers > 1:
-            pool = [ProcessWorker(ctx, i) for i in range(min(workers, len(pending)))]
+        n = min(workers, len(pending))
+        pool = [ProcessWorker(ctx, i, n) for i in range(n)]
         while pending or busy:
             for w in pool:
                 if w not in busy and pending:
@@ -304,11 +294,8 @@ def run_episodes(
                     on_start(job)
                     w.start(job)
                     busy.append(w)
-            if workers == 1:
-                ready = list(busy)
-            else:
-                by_conn = {w.conn: w for w in busy}
-                ready = [by_conn[c] for c in wait(list(by_conn))]
+            by_conn = {w.conn: w for w in busy}
+            ready = [by_conn[c] for c in wait(list(by_conn))]
             waiting = []
             for w in ready:
                 message = w.receive()
