@@ -3,14 +3,18 @@
     BENCH libero_eval_parallel_speedup=<x> target=>=1.6 PASS|FAIL
 
 Both runs go through `sam3d.train.eval.libero.run` (journal, outputs, the real LIBERO simulator, lerobot's
-`LiberoEnv`) on the same episodes: one suite, one task, a few short trials. The policy is tiny (a seeded
-random MLP over a 16 px thumbnail of both cameras and the state, batched like `LerobotRunner`), so the
-simulator dominates, as it does for pi0 on a GPU. Throughput is the episodes over the span from the first
-reset to the last step (monotonic clock, shared by the worker processes): the one-off cost of spawning the
-workers and making their envs (once per task and worker, against 50 trials per task in the protocol) is left
-out, and printed. Details and the full protocol's estimate go to stderr; stdout holds the BENCH line.
+`LiberoEnv`) on the same episodes: one suite, one task, 16 short trials. Each run's envs live in worker
+processes set up alike (one worker, or two sharing the cores). The policy is tiny (a seeded random MLP over a
+16 px thumbnail of both cameras and the state, batched like `LerobotRunner`), so the simulator dominates, as
+it does for pi0 on a GPU. A trial is 11 policy steps: the policy reads the images after steps 5 and 10, the
+protocol's cadence (openpi's 5-step chunks), so the per-step time carries the protocol's share of camera
+renders. Throughput is the episodes over the span from the first reset to the last step (monotonic clock,
+shared by the worker processes): the one-off cost of spawning the workers and making their envs (once per
+task and worker, against 50 trials per task in the protocol) is left out, and printed. 16 trials, because an
+episode is now about 1.6 s: 4 of them were too short a span to time on a 2-core machine. Details and the full
+protocol's estimate go to stderr; stdout holds the BENCH line.
 
-    python benchmarks/eval_libero.py [--trials 4] [--max-steps 10] [--workers 2]
+    python benchmarks/eval_libero.py [--trials 16] [--max-steps 11] [--workers 2]
 """
 
 from __future__ import annotations
@@ -107,8 +111,8 @@ def measure(workers: int, trials: int, max_steps: int, root: Path) -> dict:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--trials", type=int, default=4, help="trials of libero_spatial task 0 per run")
-    p.add_argument("--max-steps", type=int, default=10, help="policy steps per episode")
+    p.add_argument("--trials", type=int, default=16, help="trials of libero_spatial task 0 per run")
+    p.add_argument("--max-steps", type=int, default=11, help="policy steps per episode")
     p.add_argument("--workers", type=int, default=2, help="workers of the parallel run")
     a = p.parse_args()
     from sam3d.train.eval import libero_env as le

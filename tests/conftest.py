@@ -33,6 +33,7 @@ LONG_MODULES = (
     "tests/test_samples_so101.py",
     "tests/train/test_train_export.py",
     "tests/train/eval/test_libero.py",
+    "tests/train/eval/test_libero_env.py",
     "tests/annotate/pipeline/test_kill_resume.py",
     "tests/test_store_compat.py",
     "tests/annotate/pipeline/test_demo.py",

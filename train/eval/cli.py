@@ -85,7 +85,7 @@ def libero_cmd(
         LiberoEvalConfig.workers,
         "--workers",
         min=1,
-        help="Simulator processes, each with its own env (about 3 GB each); the policy is batched over "
+        help="Simulator processes, each with its own env (about 3.5 GB each); the policy is batched over "
         "them. The results are those of --workers 1.",
     ),
     device: Device = LiberoEvalConfig.device,

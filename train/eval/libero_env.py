@@ -169,10 +169,16 @@ def import_simulator() -> None:
 
 
 def make_task_env(
-    suite: str, task_id: int, resolution: int = ENV_RESOLUTION, episode_length: int | None = None
+    suite: str,
+    task_id: int,
+    resolution: int = ENV_RESOLUTION,
+    episode_length: int | None = None,
+    fast: bool = True,
 ) -> Any:
     """lerobot's `LiberoEnv` for one task: fixed initial states, 10 settle steps inside `reset`, two 256 px
-    cameras (`image` = agent view, `image2` = wrist), state in `robot_state`. Call `reset_to(env, i)`."""
+    cameras (`image` = agent view, `image2` = wrist), state in `robot_state`. Call `reset_to(env, i)`.
+    `fast` keeps the render context across hard resets and renders only the images that are used
+    (`RenderContextKeeper`, `CameraGate`): the same observations; `fast=False` is lerobot's env as it is."""
     prepare_libero()
     from lerobot.envs.libero import LiberoEnv, _get_suite
 
@@ -200,7 +206,9 @@ def make_task_env(
 
     ensure = getattr(env, "_ensure_env", None)
     made = lerobot_libero.OffScreenRenderEnv
-    if ensure is not None:
+    if ensure is not None and not fast:
+        ensure()
+    elif ensure is not None:
 
         def make_and_wrap(*args: Any, **kwargs: Any) -> Any:
             offscreen = made(*args, **kwargs)

@@ -71,6 +71,8 @@ def test_eval_runs_a_real_libero_task_and_writes_json_table_video(libero_eval_ru
     with av.open(str(out / ep["video"])) as c:
         frames = [f.to_ndarray(format="rgb24") for f in c.decode(video=0)]
     assert len(frames) == ep["steps"] + 1 and frames[0].shape == (256, 512, 3)
+    # A recorded episode renders every step (the others only those the policy reads): no blank frame.
+    assert all(f[:, :256].std() > 10 and f[:, 256:].std() > 10 for f in frames)
     # Resume: everything is in the journal, so no env is made, the policy is not asked, the results are the same.
     journal_before = (out / "episodes.jsonl").read_text()
     n_obs = len(spy.observations)
@@ -123,6 +125,8 @@ def test_lerobot_runner_feeds_the_policy_what_it_was_trained_on(libero_eval_run)
         img = batch[f"observation.images.{key}"][0].permute(1, 2, 0).numpy()
         np.testing.assert_allclose(img, le.dataset_view(obs["pixels"][key]) / 255.0, atol=1e-6)
     assert spy.chunks == 4 and spy.batches == [1, 1, 1, 1]  # per trial of 7 steps: a chunk at step 1 and 6
+    # Trial 1 has no video, so its mid-chunk steps are not rendered; every image the policy got was.
+    assert all(o["pixels"][k].std() > 10 for o in spy.observations for k in ("image", "image2"))
     assert all(a.shape == (7,) and np.isfinite(a).all() for a in spy.actions)
     assert not np.array_equal(spy.actions[0], spy.actions[5])
 
