@@ -267,21 +267,29 @@ class LocalCausalLMBackend:
 def load_local_causal_lm(path: str | Path, device: str = "cpu", dtype: str = "auto") -> tuple[Any, Any]:
     """Load a causal LM and tokenizer from a local directory; a checkpoint that does not fit its config
     (missing or unexpected weights) is an error, never a silently random model."""
+    from transformers import AutoModelForCausalLM, AutoTokenizer
+
+    return load_local_pretrained(path, AutoModelForCausalLM, AutoTokenizer, "a causal LM", device, dtype)
+
+
+def load_local_pretrained(
+    path: str | Path, model_cls: Any, preprocessor_cls: Any, what: str, device: str, dtype: str
+) -> tuple[Any, Any]:
+    """`model_cls` and `preprocessor_cls` (transformers' `Auto*` classes) from a `save_pretrained` folder,
+    offline; missing, unexpected or mismatched weights are a `BackendError`."""
     path = Path(path)
     if not path.is_dir():
         raise BackendError(f"local model path {path} is not a directory (expected a save_pretrained folder)")
-    from transformers import AutoModelForCausalLM, AutoTokenizer
-
     try:
-        tok = AutoTokenizer.from_pretrained(path, local_files_only=True)
-        model, info = AutoModelForCausalLM.from_pretrained(
+        pre = preprocessor_cls.from_pretrained(path, local_files_only=True)
+        model, info = model_cls.from_pretrained(
             path, local_files_only=True, dtype=dtype, output_loading_info=True
         )
     except (OSError, ValueError, KeyError, RuntimeError) as e:
-        raise BackendError(f"cannot load a causal LM from {path}: {e}") from e
+        raise BackendError(f"cannot load {what} from {path}: {e}") from e
     bad = {k: v for k, v in info.items() if k in ("missing_keys", "unexpected_keys", "mismatched_keys") and v}
     if bad:
         detail = "; ".join(f"{k}: {sorted(map(str, v))[:5]}" for k, v in bad.items())
         raise BackendError(f"checkpoint at {path} does not match its config ({detail})")
     model.to(device).eval()
-    return model, tok
+    return model, pre

@@ -19,7 +19,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
 
-from sam3d.annotate.subtasks.backends import BackendError, Completion, LocalCausalLMBackend
+from sam3d.annotate.subtasks.backends import (
+    Completion,
+    LocalCausalLMBackend,
+    load_local_pretrained,
+)
 from sam3d.annotate.subtasks.contact_sheet import (
     Keyframes,
     SheetConfig,
@@ -252,21 +256,8 @@ class LocalVisionBackend(LocalCausalLMBackend):
 def load_local_vlm(path: str | Path, device: str = "cpu", dtype: str = "auto") -> tuple[Any, Any]:
     """Load an image-text-to-text model and its processor from a local folder; a checkpoint that does not
     fit its config (missing or unexpected weights) is an error, never a silently random model."""
-    path = Path(path)
-    if not path.is_dir():
-        raise BackendError(f"local model path {path} is not a directory (expected a save_pretrained folder)")
     from transformers import AutoModelForImageTextToText, AutoProcessor
 
-    try:
-        proc = AutoProcessor.from_pretrained(path, local_files_only=True)
-        model, info = AutoModelForImageTextToText.from_pretrained(
-            path, local_files_only=True, dtype=dtype, output_loading_info=True
-        )
-    except (OSError, ValueError, KeyError, RuntimeError) as e:
-        raise BackendError(f"cannot load a vision-language model from {path}: {e}") from e
-    bad = {k: v for k, v in info.items() if k in ("missing_keys", "unexpected_keys", "mismatched_keys") and v}
-    if bad:
-        detail = "; ".join(f"{k}: {sorted(map(str, v))[:5]}" for k, v in bad.items())
-        raise BackendError(f"checkpoint at {path} does not match its config ({detail})")
-    model.to(device).eval()
-    return model, proc
+    return load_local_pretrained(
+        path, AutoModelForImageTextToText, AutoProcessor, "a vision-language model", device, dtype
+    )

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from fixtures.bags import jpeg_roundtrip, write_ros1_bag
+from fixtures.bags import BAG_MAPPING, jpeg_roundtrip, psnr, write_ros1_bag
 from sam3d.annotate.ingest import open_source
 from sam3d.annotate.ingest.base import IngestError
 from sam3d.annotate.ingest.convert import REPORT_NAME, ConvertConfig, run
@@ -20,43 +20,12 @@ from sam3d.cli import app
 
 ROOT = Path(__file__).resolve().parents[3]
 runner = CliRunner(env={"COLUMNS": "240"})  # wide enough that rich does not fold topic names
-MAPPING = """
-[[cameras]]
-topic = "/camera/front/image_raw"
-key = "observation.images.front"
-
-[[cameras]]
-topic = "/camera/wrist/image_raw"
-key = "observation.images.wrist"
-
-[[cameras]]
-topic = "/camera/side/image_raw/compressed"
-key = "observation.images.side"
-
-[state]
-topic = "/joint_states"
-
-[action]
-topic = "/action"
-
-[instruction]
-topic = "/instruction"
-
-[episodes]
-split = "marker"
-marker_topic = "/instruction"
-"""
-
-
-def psnr(a: np.ndarray, b: np.ndarray) -> float:
-    mse = float(np.mean((a.astype(np.float64) - b.astype(np.float64)) ** 2))
-    return math.inf if mse == 0 else 10 * math.log10(255.0**2 / mse)
 
 
 @pytest.fixture(scope="module")
 def converted(tmp_path_factory, ros2_mcap_bag):
     tmp = tmp_path_factory.mktemp("convert")
-    (tmp / "m.toml").write_text(MAPPING)
+    (tmp / "m.toml").write_text(BAG_MAPPING)
     report = run(ConvertConfig(src=str(ros2_mcap_bag.path), out=tmp / "dataset", mapping=tmp / "m.toml"))
     return tmp, report
 

@@ -8,48 +8,16 @@ import av
 import numpy as np
 import pytest
 
-from fixtures.bags import jpeg_roundtrip
+from fixtures.bags import BAG_MAPPING, jpeg_roundtrip, psnr
 from sam3d.annotate.ingest.base import IngestError
 from sam3d.annotate.ingest.convert import ConvertConfig, run, video_encoder
 from sam3d.annotate.ingest.encode import FrameEncoder, image_stats
-
-MAPPING = """
-[[cameras]]
-topic = "/camera/front/image_raw"
-key = "observation.images.front"
-
-[[cameras]]
-topic = "/camera/wrist/image_raw"
-key = "observation.images.wrist"
-
-[[cameras]]
-topic = "/camera/side/image_raw/compressed"
-key = "observation.images.side"
-
-[state]
-topic = "/joint_states"
-
-[action]
-topic = "/action"
-
-[instruction]
-topic = "/instruction"
-
-[episodes]
-split = "marker"
-marker_topic = "/instruction"
-"""
-
-
-def psnr(a: np.ndarray, b: np.ndarray) -> float:
-    mse = float(np.mean((a.astype(np.float64) - b.astype(np.float64)) ** 2))
-    return math.inf if mse == 0 else 10 * math.log10(255.0**2 / mse)
 
 
 @pytest.fixture(scope="module")
 def converted(tmp_path_factory, ros2_mcap_bag):
     tmp = tmp_path_factory.mktemp("encode")
-    (tmp / "m.toml").write_text(MAPPING)
+    (tmp / "m.toml").write_text(BAG_MAPPING)
     out = tmp / "dataset"
     report = run(ConvertConfig(src=str(ros2_mcap_bag.path), out=out, mapping=tmp / "m.toml"))
     return out, report

@@ -125,9 +125,11 @@ def test_a_reset_without_the_expected_settle_steps_is_refused(fast):
     from sam3d.train.eval import libero_env as le
 
     gate = le.camera_gate(fast)
-    with pytest.raises(RuntimeError, match="ran 10 settle steps \\(expected 11\\)"):
-        with gate.settling(fast.num_steps_wait + 1):
-            fast.reset(seed=le.SEED)
+    with (
+        pytest.raises(RuntimeError, match="ran 10 settle steps \\(expected 11\\)"),
+        gate.settling(fast.num_steps_wait + 1),
+    ):
+        fast.reset(seed=le.SEED)
     obs = le.reset_to(fast, INIT_STATES[0])  # the env is fine afterwards
     assert obs["pixels"]["image"].std() > 10
 
