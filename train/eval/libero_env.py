@@ -212,7 +212,7 @@ def make_task_env(
 
         def make_and_wrap(*args: Any, **kwargs: Any) -> Any:
             offscreen = made(*args, **kwargs)
-            keep_render_context(offscreen.env)
+            RenderContextKeeper(offscreen.env)
             CameraGate(offscreen.env)
             return offscreen
 
@@ -232,8 +232,8 @@ def make_task_env(
 RENDER_CONTEXT_IGNORES = frozenset({"body_pos", "body_quat", "mesh_polynormal", "site_rgba"})
 
 
-def keep_render_context(rs_env: Any) -> RenderContextKeeper:
-    """Keep the render context of a robosuite env across its hard resets while the model stays the same.
+class RenderContextKeeper:
+    """Keeps the render context of a robosuite env across its hard resets while the model stays the same.
 
     robosuite's hard reset (LIBERO's default, and lerobot's) recompiles the scene into a new model and then
     makes a new offscreen render context for it: a GL context, every texture uploaded with its mipmaps
@@ -243,12 +243,8 @@ def keep_render_context(rs_env: Any) -> RenderContextKeeper:
     (`mjr_makeContext`), so when the new model equals the old one in everything but
     `RENDER_CONTEXT_IGNORES`, the old context is bound to the new simulation instead: the same pixels, and
     the physics is untouched (the model, data and reset are robosuite's own). Otherwise a new one is made,
-    as robosuite does. Installed on this env instance only."""
-    return RenderContextKeeper(rs_env)
-
-
-class RenderContextKeeper:
-    """Wraps one robosuite env's `_destroy_sim`, `_initialize_sim` and `close` (see `keep_render_context`)."""
+    as robosuite does. Installed on this env instance only: wraps its `_destroy_sim`, `_initialize_sim` and
+    `close`."""
 
     def __init__(self, rs_env: Any) -> None:
         self.env = rs_env

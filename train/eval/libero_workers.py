@@ -4,11 +4,12 @@ One episode is the generator `play_episode`: it yields an observation whenever i
 next `replan_steps` actions, and returns the episode's result. `--workers N` plays the episodes in N spawned
 processes (`ProcessWorker`, one for `--workers 1` too), each with its own env, talking to this process over a
 pipe; this process runs the policy only. The simulator's processes are set up for it alike, whatever N:
-glibc's allocator, the garbage collector, and the renderer's threads (the cores shared out). `run_episodes` hands out the episodes and, each time some workers wait for
-actions, queries the policy once for all of them (lerobot's vectorised eval batches its envs the same way;
-openpi runs a policy server for several clients). An episode's outcome depends only on the episode: the env
-is reset to the trial's fixed initial state with the same seed, and the policy's flow noise comes from a
-generator seeded by the trial (`episode_rng`), so N workers give the results of one.
+glibc's allocator, the garbage collector, and the renderer's threads (the cores shared out). `run_episodes`
+hands out the episodes and, each time some workers wait for actions, queries the policy once for all of them
+(lerobot's vectorised eval batches its envs the same way; openpi runs a policy server for several clients).
+An episode's outcome depends only on the episode: the env is reset to the trial's fixed initial state with the
+same seed, and the policy's flow noise comes from a generator seeded by the trial (`episode_rng`), so N
+workers give the results of one.
 """
 
 from __future__ import annotations
