@@ -6,6 +6,7 @@ a kill the same way: a reader sees either the old file or the whole new one, nev
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -60,6 +61,37 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
         tmp.unlink(missing_ok=True)
         raise
     fsync_dir(path.parent)
+
+
+def temporary_of(name: str) -> str | None:
+    """The stem of the file or folder that `name` is a temporary of, else None. Every temporary name this
+    project makes is `.<stem>.<anything>` + `TMP_SUFFIX` (`atomic_path`, `atomic_dir`, `replace_dir`'s
+    moved-aside folder, a conversion's partial dataset): what a killed run may leave beside its output."""
+    if name.startswith(".") and name.endswith(TMP_SUFFIX) and len(name) > 1 + len(TMP_SUFFIX):
+        return name[1:].split(".", 1)[0]
+    return None
+
+
+def remove_temporaries(root: str | Path, *, skip: tuple[str, ...] = ()) -> int:
+    """Remove the temporary files and folders (`temporary_of`) under `root`, except under the top-level
+    folders in `skip`; returns how many. For a finished output whose writers have all stopped: a killed
+    run's leftovers, never a write in flight."""
+    removed = 0
+    for parent, dirs, files in os.walk(root):
+        top = Path(parent) == Path(root)
+        for d in list(dirs):
+            if top and d in skip:
+                dirs.remove(d)
+            elif temporary_of(d) is not None:
+                dirs.remove(d)
+                shutil.rmtree(Path(parent) / d, ignore_errors=True)
+                removed += 1
+        for f in files:
+            if temporary_of(f) is not None:
+                with contextlib.suppress(FileNotFoundError):
+                    (Path(parent) / f).unlink()
+                    removed += 1
+    return removed
 
 
 def atomic_write(path: str | Path, data: bytes | str) -> None:

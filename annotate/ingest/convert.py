@@ -25,7 +25,7 @@ import numpy as np
 from sam3d.annotate.ingest import open_source
 from sam3d.annotate.ingest.base import Episode, IngestError
 from sam3d.annotate.ingest.encode import FrameEncoder
-from sam3d.schemas.fileio import atomic_write_json, replace_dir
+from sam3d.schemas.fileio import TMP_SUFFIX, atomic_write_json, replace_dir
 
 REPORT_NAME = "sam3d_ingest.json"
 STATE_KEY, ACTION_KEY = "observation.state", "action"
@@ -151,7 +151,7 @@ def _run(config: ConvertConfig, on_frame, on_episode) -> ConvertReport:
         video_backend=config.video_backend,
     )
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.parent / f".{out.name}.partial-{os.getpid()}"
+    tmp = out.parent / f".{out.name}.partial-{os.getpid()}{TMP_SUFFIX}"
     if tmp.exists():
         shutil.rmtree(tmp)
     report = ConvertReport(out)

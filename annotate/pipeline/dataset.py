@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -132,12 +133,17 @@ def ensure_lerobot(
     from sam3d.annotate.ingest.convert import ConvertConfig
     from sam3d.annotate.ingest.convert import run as convert_run
     from sam3d.annotate.pipeline.journal import journal_lock
-    from sam3d.schemas.fileio import atomic_write
+    from sam3d.schemas.fileio import atomic_write, temporary_of
 
     # Under the store's lock: shards of a job array starting together convert once; the others wait,
     # then find the conversion done.
     with journal_lock(out):
         if not converted():
+            # A conversion killed part-way left its partial folder; conversions hold this lock, so none is
+            # in flight: reclaim the space before writing another.
+            for p in out.iterdir():
+                if temporary_of(p.name) == target.name and p.is_dir():
+                    shutil.rmtree(p, ignore_errors=True)
             echo(f"converting {src} into a LeRobot v3 dataset at {target} (once; reruns reuse it)")
             convert_run(ConvertConfig(src=str(src), out=target, mapping=mapping, overwrite=target.exists()))
             atomic_write(marker, (json.dumps(key, indent=1) + "\n").encode())

@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from sam3d.annotate.pipeline import journal
+from sam3d.annotate.pipeline.cache import DEFAULT_DIR as DEFAULT_CACHE_DIR
 from sam3d.annotate.pipeline.config import AnnotateConfig, ConfigError
 from sam3d.annotate.pipeline.dataset import CONVERSION_KEY, ensure_lerobot, open_view
 from sam3d.annotate.pipeline.summary import (
@@ -33,13 +34,13 @@ from sam3d.annotate.pipeline.summary import (
 )
 from sam3d.errors import EXIT_BAD_INPUT, UserError, exit_code_of
 from sam3d.schemas import layout
-from sam3d.schemas.fileio import atomic_write
+from sam3d.schemas.fileio import atomic_write, remove_temporaries, temporary_of
 from sam3d.schemas.manifest import Manifest, StudentGrid, TokenPackSpec
 from sam3d.schemas.store import StoreError, StoreWriter, read_manifest
 
 # What an annotate run may find in its output folder besides the store's own files.
 WORKING = {
-    "step_cache",
+    DEFAULT_CACHE_DIR,
     "annotate",
     "inspect",
     layout.DATASET_DIR,
@@ -48,6 +49,8 @@ WORKING = {
     SUMMARY,
 }
 STORE_FILES = {layout.MANIFEST, layout.JOURNAL, "subtasks", "frames", "tokens"}
+# A run killed while it wrote one of those leaves a temporary of it (`temporary_of`): a resume accepts it.
+OWN_STEMS = {Path(name).stem for name in WORKING | STORE_FILES}
 
 
 class OutputError(UserError, ValueError):
@@ -60,7 +63,7 @@ def _check_out(out: Path, overwrite: bool) -> None:
     if not out.exists():
         return
     names = {p.name for p in out.iterdir()}
-    foreign = sorted(names - WORKING - STORE_FILES)
+    foreign = sorted(n for n in names - WORKING - STORE_FILES if temporary_of(n) not in OWN_STEMS)
     if foreign:
         raise OutputError(
             f"--out {out}: the folder holds files that are not a feature store's ({', '.join(foreign[:5])}"
@@ -156,7 +159,7 @@ def _leave_as_found(out: Path, found: set[str] | None) -> None:
                 shutil.rmtree(p, ignore_errors=True)
             else:
                 p.unlink(missing_ok=True)
-        elif p.name not in found and p.name.startswith(f".{layout.DATASET_DIR}.partial-") and p.is_dir():
+        elif p.name not in found and temporary_of(p.name) == layout.DATASET_DIR and p.is_dir():
             shutil.rmtree(p, ignore_errors=True)  # a conversion's temporary folder
 
 
@@ -346,10 +349,8 @@ def finish(
 
     with journal.journal_lock(out):
         complete = journal.canonicalise(out, planned)
-        if complete:
-            for tmp in out.rglob("*" + layout.TMP_SUFFIX):
-                if "step_cache" not in tmp.parts:
-                    tmp.unlink(missing_ok=True)
+        if complete:  # every writer is done: what is left of killed writes goes
+            remove_temporaries(out, skip=(DEFAULT_CACHE_DIR,))
             if started is not None:
                 _clear_cache_leftovers(Path(cfg.step_cache_dir), started)
     report = verify_store(out)

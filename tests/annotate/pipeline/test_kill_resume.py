@@ -15,6 +15,7 @@ import random
 import signal
 import sys
 import time
+from functools import partial
 from pathlib import Path
 
 from pipeline_helpers import diff_stores, verify_code
@@ -33,17 +34,24 @@ N_STARTUP_KILLS = 3  # of the 10: the others land after the store's manifest exi
 
 
 def annotate_child(dataset: str, out: str) -> None:
-    """The child: `run()` exactly as `sam3d annotate DATASET --out OUT --preset tiny` calls it."""
-    devnull = os.open(os.devnull, os.O_WRONLY)
-    os.dup2(devnull, 1)
-    os.dup2(devnull, 2)
+    """The child: `run()` exactly as `sam3d annotate DATASET --out OUT --preset tiny` calls it. What it
+    prints (a traceback included) is appended to OUT.log, beside the store."""
+    log = os.open(f"{out}.log", os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+    os.dup2(log, 1)
+    os.dup2(log, 2)
     from sam3d.annotate.pipeline.config import AnnotateConfig
     from sam3d.annotate.pipeline.run import run
 
     summary = run(
-        AnnotateConfig(dataset=dataset, out=Path(out), preset="tiny", progress=False), echo=lambda *a: None
+        AnnotateConfig(dataset=dataset, out=Path(out), preset="tiny", progress=False),
+        echo=partial(print, flush=True),
     )
     sys.exit(0 if summary["verify"] == 0 else 1)
+
+
+def _log_tail(out: Path, lines: int = 25) -> str:
+    log = Path(f"{out}.log")
+    return "\n".join(log.read_text(errors="replace").splitlines()[-lines:]) if log.exists() else "(no log)"
 
 
 def _phase(out: Path) -> str:
@@ -78,7 +86,7 @@ def test_sigkill_at_random_moments_then_resume(tmp_path, small_dataset, referenc
         time.sleep(0.01)
     p.join()
     duration = time.perf_counter() - t0
-    assert p.exitcode == 0
+    assert p.exitcode == 0, _log_tail(tmp_path / "uninterrupted")
     assert diff_stores(tmp_path / "uninterrupted", reference_store) == []
 
     rng = random.Random(20240609)
@@ -110,7 +118,9 @@ def test_sigkill_at_random_moments_then_resume(tmp_path, small_dataset, referenc
         # Resume: the same command, run to the end.
         p = start(out)
         p.join()
-        assert p.exitcode == 0, f"resume after a kill at {moment:.2f} s ({phases[-1]}) failed"
+        assert p.exitcode == 0, (
+            f"resume after a kill at {moment:.2f} s ({phases[-1]}) failed:\n{_log_tail(out)}"
+        )
         assert verify_code(out) == 0
         assert diff_stores(out, reference_store) == [], f"kill at {moment:.2f} s ({phases[-1]})"
     # The kills must have hit the work itself, not only start-up.

@@ -42,6 +42,49 @@ def test_cut_off_journal_line_is_dropped_then_the_run_resumes(tmp_path, small_da
     assert diff_stores(out, reference_store) == []
 
 
+def test_a_kill_during_a_top_level_write_leaves_a_store_that_resumes(
+    tmp_path, small_dataset, reference_store
+):
+    """A kill while the manifest, the journal (canonicalised at the end), the summary or a conversion was
+    being written leaves that write's temporary beside the store: the resume takes it for what it is, the
+    finished store has none of them, and a file that is no temporary of ours is still refused."""
+    out = copy_store(reference_store, tmp_path / "store")
+    (out / "annotate_summary.json").unlink()  # killed while the summary was written: it is not there yet
+    leftovers = [
+        ".annotate_summary.k1ll3d.json.tmp",
+        ".journal.k1ll3d.jsonl.tmp",
+        ".manifest.k1ll3d.json.tmp",
+        ".sam3d_annotate_source.k1ll3d.json.tmp",
+    ]
+    for name in leftovers:
+        (out / name).write_text('{"cut')
+    partial = out / ".dataset.partial-4242.tmp" / "meta"  # a conversion's folder, killed half-way
+    partial.mkdir(parents=True)
+    (partial / "info.json").write_text("{")
+    (out / "frames" / "chunk-000" / ".episode_000001.k1ll3d.parquet.tmp").write_bytes(b"PAR1")
+    code, output = annotate(str(small_dataset), "--out", str(out), "--preset", "tiny")
+    assert code == 0, output
+    assert verify_code(out) == 0
+    assert diff_stores(out, reference_store) == []  # the leftovers are gone, the summary is back
+
+    (out / ".notes.k1ll3d.txt.tmp").write_text("mine")  # hidden and .tmp, but no temporary of a store file
+    code, output = annotate(str(small_dataset), "--out", str(out), "--preset", "tiny")
+    assert code == 2 and ".notes.k1ll3d.txt.tmp" in output and "not a feature store's" in output
+
+
+def test_temporary_names(tmp_path):
+    from sam3d.schemas.fileio import atomic_path, temporary_of
+
+    assert temporary_of(".journal.abc123.jsonl.tmp") == "journal"
+    assert temporary_of(".dataset.partial-17.tmp") == "dataset"
+    assert temporary_of(".dataset.old-17.tmp") == "dataset"
+    for name in ("journal.jsonl", ".tmp", "journal.jsonl.tmp", ".hidden", "dataset"):
+        assert temporary_of(name) is None, name
+    with atomic_path(tmp_path / "annotate_summary.json") as tmp:  # the names atomic writes really use
+        assert temporary_of(tmp.name) == "annotate_summary"
+        tmp.write_text("{}")
+
+
 def test_canonical_journal(tmp_path, reference_store):
     out = copy_store(reference_store, tmp_path / "store")
     ref = (out / "journal.jsonl").read_text()
@@ -86,8 +129,12 @@ def test_bag_is_converted_once_and_annotated(tmp_path):
         '[episodes]\nsplit = "marker"\nmarker_topic = "/instruction"\n'
     )
     out = tmp_path / "store"
+    # A first attempt killed while it converted: its partial dataset is all it left.
+    (out / ".dataset.partial-4242.tmp" / "videos").mkdir(parents=True)
+    (out / ".dataset.partial-4242.tmp" / "videos" / "file-000.mp4").write_bytes(b"\0" * 1024)
     code, output = annotate(str(bag), "--out", str(out), "--preset", "tiny", "--mapping", str(mapping))
     assert code == 0, output
+    assert sorted(p.name for p in out.iterdir() if p.name.startswith(".")) == []
     m = json.loads((out / "manifest.json").read_text())
     assert m["source"]["kind"] == "rosbag1" and m["source"]["dataset_root"] == "dataset"
     assert m["episodes"] == [0, 1] and verify_code(out) == 0
