@@ -6,7 +6,6 @@ a kill the same way: a reader sees either the old file or the whole new one, nev
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import json
 import os
@@ -72,26 +71,20 @@ def temporary_of(name: str) -> str | None:
     return None
 
 
-def remove_temporaries(root: str | Path, *, skip: tuple[str, ...] = ()) -> int:
+def remove_temporaries(root: str | Path, *, skip: tuple[str, ...] = ()) -> None:
     """Remove the temporary files and folders (`temporary_of`) under `root`, except under the top-level
-    folders in `skip`; returns how many. For a finished output whose writers have all stopped: a killed
-    run's leftovers, never a write in flight."""
-    removed = 0
+    folders in `skip`. For a finished output whose writers have all stopped: a killed run's leftovers,
+    never a write in flight."""
+    root = Path(root)
     for parent, dirs, files in os.walk(root):
-        top = Path(parent) == Path(root)
         for d in list(dirs):
-            if top and d in skip:
-                dirs.remove(d)
-            elif temporary_of(d) is not None:
-                dirs.remove(d)
-                shutil.rmtree(Path(parent) / d, ignore_errors=True)
-                removed += 1
+            if (d in skip and Path(parent) == root) or temporary_of(d) is not None:
+                dirs.remove(d)  # not walked into
+                if temporary_of(d) is not None:
+                    shutil.rmtree(Path(parent) / d, ignore_errors=True)
         for f in files:
             if temporary_of(f) is not None:
-                with contextlib.suppress(FileNotFoundError):
-                    (Path(parent) / f).unlink()
-                    removed += 1
-    return removed
+                (Path(parent) / f).unlink(missing_ok=True)
 
 
 def atomic_write(path: str | Path, data: bytes | str) -> None:
