@@ -116,8 +116,9 @@ def main() -> None:
     p.add_argument("--workers", type=int, default=2, help="workers of the parallel run")
     a = p.parse_args()
     from sam3d.train.eval import libero_env as le
+    from sam3d.train.eval.libero_setup import prepare_libero
 
-    le.prepare_libero()
+    prepare_libero()
     log(f"load average before: {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
     with tempfile.TemporaryDirectory(prefix="bench_eval_libero_") as tmp:
         one = measure(1, a.trials, a.max_steps, Path(tmp))

@@ -4,7 +4,7 @@
 
 For every task of the four suites (or the first `--tasks` of each), the first `--states` fixed initial states (the benchmark's, as `sam3d
 eval libero` starts its trials) are set in the installed simulator (hf-libero, robosuite, MuJoCo, headless
-EGL or OSMesa as `train/eval/libero_env.py` sets it up) and both cameras (agent view, wrist) are rendered
+EGL or OSMesa as `train/eval/libero_setup.py` sets it up) and both cameras (agent view, wrist) are rendered
 at 256 px with MuJoCo's segmentation, mapped to robosuite's instances (`model.geom_ids_to_instances`) and
 turned into the LIBERO datasets' orientation (the simulator's image rotated 180 degrees). The targets of a
 task are the objects its BDDL goal moves or acts on: each goal predicate's first argument (a region such as
@@ -71,7 +71,7 @@ def render_instances(env, renderer, camera: str) -> np.ndarray:
 
 
 def measure(suites: list[str], states: int, tasks: int = 10) -> dict:
-    from sam3d.train.eval.libero_env import prepare_libero
+    from sam3d.train.eval.libero_setup import prepare_libero
 
     prepare_libero()
     import mujoco

@@ -558,7 +558,7 @@ def eval_command(
 def run_lerobot_eval(
     export: Path, out: Path, steps: int, device: str = "cpu", debug_tiny: bool = False, dtype: str = "float32"
 ) -> str:
-    from sam3d.train.eval.libero_env import prepare_libero
+    from sam3d.train.eval.libero_setup import prepare_libero
 
     assets = prepare_libero()  # writes LIBERO's config.yaml; sets LIBERO_CONFIG_PATH and MUJOCO_GL here
     shutil.rmtree(out, ignore_errors=True)

@@ -20,7 +20,7 @@ USER_ERRORS = [
     ("sam3d.schemas.version", "IncompatibleStoreError", 2, ValueError),
     ("sam3d.annotate.pipeline.config", "ConfigError", 2, ValueError),
     ("sam3d.annotate.pipeline.plan", "PlanError", 2, ValueError),
-    ("sam3d.annotate.pipeline.run", "OutputError", 2, ValueError),
+    ("sam3d.annotate.pipeline.output", "OutputError", 2, ValueError),
     ("sam3d.annotate.pipeline.annotator", "AnnotateError", 1, RuntimeError),
     ("sam3d.annotate.ingest.base", "IngestError", 2, Exception),
     ("sam3d.annotate.grounding.models", "ModelLoadError", 2, ValueError),
@@ -37,7 +37,7 @@ USER_ERRORS = [
     ("sam3d.train.loop", "SetupError", 2, ValueError),
     ("sam3d.train.eval.policy", "CheckpointError", 2, ValueError),
     ("sam3d.train.probe", "ProbeError", 2, ValueError),
-    ("sam3d.train.eval.libero_env", "LiberoUnavailable", 4, RuntimeError),
+    ("sam3d.train.eval.libero_setup", "LiberoUnavailable", 4, RuntimeError),
     ("sam3d.train.eval.calvin", "CalvinUnavailable", 4, RuntimeError),
 ]
 

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from sam3d.train.eval import libero_env as le
+from sam3d.train.eval.libero_setup import LiberoUnavailable
 
 STATE_NAMES = ["eef_x", "eef_y", "eef_z", "eef_ax", "eef_ay", "eef_az", "gripper_left", "gripper_right"]
 ACTION_NAMES = ["dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper"]
@@ -136,7 +137,7 @@ def main(argv: list[str] | None = None) -> None:
     a = p.parse_args(argv)
     try:
         ds = write_rollout_dataset(a.out, a.suite, tuple(a.tasks), a.episodes, a.steps, a.seed)
-    except (le.LiberoUnavailable, FileExistsError, ValueError) as e:
+    except (LiberoUnavailable, FileExistsError, ValueError) as e:
         raise SystemExit(f"error: {e}") from e
     print(
         f"wrote {ds.meta.total_episodes} episodes, {ds.meta.total_frames} frames, {len(ds.meta.tasks)} tasks to {a.out}"

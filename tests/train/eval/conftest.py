@@ -15,11 +15,11 @@ ROLLOUT_STEPS = 6
 
 
 def _require_libero():
-    from sam3d.train.eval import libero_env as le
+    from sam3d.train.eval.libero_setup import LiberoUnavailable, prepare_libero
 
     try:
-        le.prepare_libero()
-    except le.LiberoUnavailable as e:  # the `libero` extra is part of `make install`; say so if it is missing
+        prepare_libero()
+    except LiberoUnavailable as e:  # the `libero` extra is part of `make install`; say so if it is missing
         pytest.fail(f"LIBERO is not installed in this venv: {e}")
 
 

@@ -33,8 +33,9 @@ def _record(env, le, observe=lambda k: True) -> list[list[tuple]]:
 def plain():
     """lerobot's env as it is, and what it observes."""
     from sam3d.train.eval import libero_env as le
+    from sam3d.train.eval.libero_setup import prepare_libero
 
-    le.prepare_libero()
+    prepare_libero()
     env = le.make_task_env(SUITE, TASK, fast=False)
     assert le.camera_gate(env) is None and "_initialize_sim" not in vars(env._env.env)
     reference = _record(env, le)
@@ -45,8 +46,9 @@ def plain():
 @pytest.fixture(scope="module")
 def fast():
     from sam3d.train.eval import libero_env as le
+    from sam3d.train.eval.libero_setup import prepare_libero
 
-    le.prepare_libero()
+    prepare_libero()
     env = le.make_task_env(SUITE, TASK)
     yield env
     env.close()
@@ -100,14 +102,14 @@ def test_kept_context_not_reused_once_another_env_freed_its_objects(plain, fast)
 
 
 def test_render_inputs_ignore_placements_only(fast):
-    from sam3d.train.eval import libero_env as le
+    from sam3d.train.eval.libero_render import same_render_inputs
 
     model = fast._env.env.sim.model._model
     other = copy.copy(model)
-    assert le.same_render_inputs(model, other)
+    assert same_render_inputs(model, other)
     other.body_pos[1] += 0.1  # LIBERO's hard reset moves bodies: not in the render context
     other.site_rgba[:] = 0.5
-    assert le.same_render_inputs(model, other)
+    assert same_render_inputs(model, other)
     for change in (
         lambda m: m.tex_data.__setitem__(len(m.tex_data) // 2, m.tex_data[len(m.tex_data) // 2] ^ 1),
         lambda m: m.mat_rgba.__setitem__((0, 0), m.mat_rgba[0, 0] + 0.5),
@@ -116,7 +118,7 @@ def test_render_inputs_ignore_placements_only(fast):
     ):
         changed = copy.copy(model)
         change(changed)
-        assert not le.same_render_inputs(model, changed)
+        assert not same_render_inputs(model, changed)
 
 
 def test_a_reset_without_the_expected_settle_steps_is_refused(fast):
