@@ -12,6 +12,7 @@ executors.py local (decode prefetched on a thread) and Ray Data (an actor pool, 
 journal.py   the store's journal made safe for several writers, repaired after a kill, canonical at the end
 summary.py   annotate_summary.json, the per-stage rates of the progress display
 dryrun.py    --dry-run: calls, GPU-hours per stage on a named GPU, store size
+output.py    the --out folder: what it may hold, --overwrite, undoing bad input, opening the store writer
 run.py       run(config): plan, execute, verify, summarise
 ```
 Nothing here is imported by `train/`; the steps never import the executors' engines.

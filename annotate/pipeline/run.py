@@ -15,7 +15,6 @@ from __future__ import annotations
 import contextlib
 import json
 import pickle
-import shutil
 import time
 from pathlib import Path
 from typing import Any
@@ -23,7 +22,8 @@ from typing import Any
 from sam3d.annotate.pipeline import journal
 from sam3d.annotate.pipeline.cache import DEFAULT_DIR as DEFAULT_CACHE_DIR
 from sam3d.annotate.pipeline.config import AnnotateConfig, ConfigError
-from sam3d.annotate.pipeline.dataset import CONVERSION_KEY, ensure_lerobot, open_view
+from sam3d.annotate.pipeline.dataset import ensure_lerobot, open_view
+from sam3d.annotate.pipeline.output import STORE_FILES, check_out, clear_store, leave_as_found, open_writer
 from sam3d.annotate.pipeline.summary import (
     SUMMARY,
     Progress,
@@ -32,57 +32,11 @@ from sam3d.annotate.pipeline.summary import (
     format_summary,
     record_path,
 )
-from sam3d.errors import EXIT_BAD_INPUT, UserError, exit_code_of
+from sam3d.errors import EXIT_BAD_INPUT, exit_code_of
 from sam3d.schemas import layout
-from sam3d.schemas.fileio import atomic_write, remove_temporaries, temporary_of
+from sam3d.schemas.fileio import atomic_write, remove_temporaries
 from sam3d.schemas.manifest import Manifest, StudentGrid, TokenPackSpec
-from sam3d.schemas.store import StoreError, StoreWriter, read_manifest
-
-# What an annotate run may find in its output folder besides the store's own files.
-WORKING = {
-    DEFAULT_CACHE_DIR,
-    "annotate",
-    "inspect",
-    layout.DATASET_DIR,
-    journal.LOCK_FILE,
-    CONVERSION_KEY,
-    SUMMARY,
-}
-STORE_FILES = {layout.MANIFEST, layout.JOURNAL, "subtasks", "frames", "tokens"}
-# A run killed while it wrote one of those leaves a temporary of it (`temporary_of`): a resume accepts it.
-OWN_STEMS = {Path(name).stem for name in WORKING | STORE_FILES}
-
-
-class OutputError(UserError, ValueError):
-    """The output folder cannot take this run (not a store, another run's settings); says what to do."""
-
-
-def _check_out(out: Path, overwrite: bool) -> None:
-    if out.exists() and not out.is_dir():
-        raise OutputError(f"--out {out}: is a file, not a folder")
-    if not out.exists():
-        return
-    names = {p.name for p in out.iterdir()}
-    foreign = sorted(n for n in names - WORKING - STORE_FILES if temporary_of(n) not in OWN_STEMS)
-    if foreign:
-        raise OutputError(
-            f"--out {out}: the folder holds files that are not a feature store's ({', '.join(foreign[:5])}"
-            f"{' ...' if len(foreign) > 5 else ''}); give a new or empty folder, or an existing store"
-        )
-    if layout.MANIFEST not in names and names & (STORE_FILES - {layout.MANIFEST}) and not overwrite:
-        raise OutputError(
-            f"--out {out}: episode files or a journal without a manifest.json (a store whose manifest was "
-            "deleted?); pass --overwrite to start it afresh"
-        )
-
-
-def _clear_store(out: Path) -> None:
-    """--overwrite: remove the store (journal first, so a kill part-way never leaves finished-looking
-    episodes); the step cache and a converted dataset are kept and reused where their keys still match."""
-    for name in (layout.JOURNAL, layout.MANIFEST, SUMMARY):
-        (out / name).unlink(missing_ok=True)
-    for name in ("subtasks", "frames", "tokens", "annotate"):
-        shutil.rmtree(out / name, ignore_errors=True)
+from sam3d.schemas.store import StoreError, read_manifest
 
 
 def _manifest(cfg: AnnotateConfig, view, selection, cameras, steps, grid) -> Manifest:
@@ -105,30 +59,6 @@ def _manifest(cfg: AnnotateConfig, view, selection, cameras, steps, grid) -> Man
     )
 
 
-def _open_writer(out: Path, manifest: Manifest) -> StoreWriter:
-    """Create the store, or reopen it to resume. A store made for a different set of episodes but the same
-    settings is extended (its planned episodes become the union); any other difference is an error."""
-    path = out / layout.MANIFEST
-    if path.exists():
-        old = read_manifest(out)
-        a, b = old.model_dump(mode="json"), manifest.model_dump(mode="json")
-        if {k: v for k, v in a.items() if k not in ("created", "episodes")} == {
-            k: v for k, v in b.items() if k not in ("created", "episodes")
-        } and old.episodes != manifest.episodes:
-            merged = old.model_copy(update={"episodes": sorted(set(old.episodes) | set(manifest.episodes))})
-            atomic_write(path, merged.to_json().encode())
-        try:
-            return StoreWriter.create(
-                out, manifest.model_copy(update={"episodes": read_manifest(out).episodes})
-            )
-        except StoreError as e:
-            raise OutputError(
-                f"{e}. The store in --out was made with other settings: pass --overwrite to rebuild it "
-                "(unchanged steps are reused from the step cache), or choose another --out"
-            ) from None
-    return StoreWriter.create(out, manifest)
-
-
 def run(cfg: AnnotateConfig, echo=print) -> dict[str, Any]:
     """Annotate `cfg.dataset` into `cfg.out`; returns the summary (or, with dry_run, the estimate).
 
@@ -141,26 +71,8 @@ def run(cfg: AnnotateConfig, echo=print) -> dict[str, Any]:
         return _run(cfg, echo)
     except BaseException as e:
         if exit_code_of(e) == EXIT_BAD_INPUT:
-            _leave_as_found(out, found)
+            leave_as_found(out, found)
         raise
-
-
-def _leave_as_found(out: Path, found: set[str] | None) -> None:
-    """Undo what a run that stopped on bad input wrote, unless it got as far as a store (which then
-    verifies incomplete, and resumes)."""
-    if not out.is_dir() or (layout.MANIFEST not in (found or set()) and (out / layout.MANIFEST).exists()):
-        return
-    if found is None:
-        shutil.rmtree(out, ignore_errors=True)
-        return
-    for p in out.iterdir():
-        if p.name not in found and p.name in {journal.LOCK_FILE, CONVERSION_KEY, layout.DATASET_DIR}:
-            if p.is_dir():
-                shutil.rmtree(p, ignore_errors=True)
-            else:
-                p.unlink(missing_ok=True)
-        elif p.name not in found and temporary_of(p.name) == layout.DATASET_DIR and p.is_dir():
-            shutil.rmtree(p, ignore_errors=True)  # a conversion's temporary folder
 
 
 def _check_instructions(step, view, episodes: list[int]) -> None:
@@ -193,7 +105,7 @@ def _has_spans(episode) -> bool:
 def _run(cfg: AnnotateConfig, echo) -> dict[str, Any]:
     started = time.time()
     out = Path(cfg.out)
-    _check_out(out, cfg.overwrite)
+    check_out(out, cfg.overwrite)
     root, repo_id, kind, ds_root = ensure_lerobot(
         cfg.dataset, out, cfg.mapping, convert=not cfg.dry_run, echo=echo
     )
@@ -238,7 +150,7 @@ def _run(cfg: AnnotateConfig, echo) -> dict[str, Any]:
     _check_instructions(subtask_step, view, mine)
     if cfg.overwrite and out.is_dir() and {p.name for p in out.iterdir()} & STORE_FILES:
         echo(f"--overwrite: removing the store in {out} (the step cache is kept)")
-        _clear_store(out)
+        clear_store(out)
     paths = model_paths(cfg)
     ray_mode = cfg.executor == "ray"
     # The driver needs the steps' records (weight hashes, teacher spec) for the manifest; in Ray mode the
@@ -249,7 +161,7 @@ def _run(cfg: AnnotateConfig, echo) -> dict[str, Any]:
     with journal.journal_lock(out):
         if journal.repair(out):
             echo(f"{out / layout.JOURNAL}: dropped a line cut off by a killed run")
-        writer = _open_writer(out, manifest)
+        writer = open_writer(out, manifest)
     planned = list(writer.manifest.episodes)
     done_before = set(writer.done)
     todo = [e for e in mine if e not in done_before]
