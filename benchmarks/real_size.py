@@ -259,9 +259,9 @@ def train_setup(work: Path, args, **policy_overrides):
     """The pi0_libero preset's policy config on a D_T = 1024 store of the dataset, and its processors."""
     from fixtures.store import write_sample_store  # the fixture writer: a store with object tokens
     from sam3d.train import presets
-    from sam3d.train.data import check_store, open_dataset_meta, open_store
     from sam3d.train.loop import build_policy_config
     from sam3d.train.policy.processor_pi0_align import make_pi0_align_pre_post_processors
+    from sam3d.train.store_checks import check_store, open_dataset_meta, open_store
 
     dataset, eps = prepare_inputs(work, args.episodes, args.frames)
     store_root = work / "train_store"
@@ -331,8 +331,9 @@ def part_train(work: Path, args) -> str:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from sam3d.train import checkpoint as ckpt_io
-    from sam3d.train.data import TargetJoin, dataset_root
+    from sam3d.train.join import TargetJoin
     from sam3d.train.policy.modeling_pi0_align import PI0AlignPolicy
+    from sam3d.train.store_checks import dataset_root
 
     overrides = {}
     if args.debug_tiny:  # the same code on a tiny pi0 of 13 layers, to check the script in seconds

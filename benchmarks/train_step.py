@@ -10,7 +10,7 @@
   the store's targets joined over the same batch without them, on a LeRobot v3 dataset written by lerobot
   and a store with D_T = 1024 fp16 object tokens. Both collate the same decoded samples (decoding is timed
   once per batch: its run-to-run variance is far larger than the join), medians over batches. The store is
-  read as training reads it (`sam3d.train.data.CheckedStoreReader`: plain reads, each pack's identity
+  read as training reads it (`sam3d.train.join.CheckedStoreReader`: plain reads, each pack's identity
   checked before its read).
 - On stderr: the store verification `sam3d train` runs before step 1 (sha256 of every file, GB/s), on that
   store and on one 256 MB file (`--hash-mb`).
@@ -114,7 +114,8 @@ def cache_join_ratio(batches: int, batch: int) -> float:
 
     from fixtures.store import write_sample_store  # fixture writers only
     from sam3d.demo.sample import make_dataset
-    from sam3d.train.data import TargetJoin, open_checked_store, verify_for_training
+    from sam3d.train.join import TargetJoin
+    from sam3d.train.store_checks import open_checked_store, verify_for_training
 
     with tempfile.TemporaryDirectory() as tmp:
         ds, episodes = make_dataset(Path(tmp) / "dataset", n_episodes=4, n_frames=40)

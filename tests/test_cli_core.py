@@ -30,7 +30,7 @@ USER_ERRORS = [
     ("sam3d.annotate.subtasks.decompose", "DecompositionError", 1, RuntimeError),
     ("sam3d.annotate.subtasks.backends", "BackendError", 1, RuntimeError),
     ("sam3d.annotate.report", "InspectError", 2, ValueError),
-    ("sam3d.train.data", "StoreMismatchError", 2, ValueError),
+    ("sam3d.train.store_checks", "StoreMismatchError", 2, ValueError),
     ("sam3d.train.checkpoint", "RunDirError", 2, ValueError),
     ("sam3d.train.policy.modeling_pi0_align", "WeightsMismatchError", 2, ValueError),
     ("sam3d.train.export", "ExportError", 2, ValueError),

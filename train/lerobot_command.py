@@ -44,7 +44,7 @@ def tiny_tokenizer_dir(tasks: list[str], vocab_size: int) -> Path:
 
 def lerobot_command(cfg: TrainConfig) -> tuple[list[str], list[str]]:
     """-> (the `lerobot-train` argv, notes on what it trains differently)."""
-    from sam3d.train.data import dataset_meta_of, dataset_root, read_store_manifest
+    from sam3d.train.store_checks import dataset_meta_of, dataset_root, read_store_manifest
 
     store = Path(cfg.cache).resolve()
     manifest = read_store_manifest(store)

@@ -24,21 +24,7 @@ import torch
 
 from sam3d.errors import UserError
 from sam3d.train import checkpoint as ckpt_io
-from sam3d.train.data import (
-    EpochSampler,
-    PackReadError,
-    SeededItems,
-    TargetJoin,
-    check_store,
-    color_jitter,
-    dataset_meta_of,
-    dataset_root,
-    open_checked_store,
-    policy_cameras,
-    read_store_manifest,
-    training_episodes,
-    verify_for_training,
-)
+from sam3d.train.join import PackReadError, TargetJoin
 from sam3d.train.metrics import Metrics, plot_loss_curve
 from sam3d.train.policy.configuration_pi0_align import PI0AlignConfig
 from sam3d.train.policy.modeling_pi0_align import (
@@ -48,6 +34,17 @@ from sam3d.train.policy.modeling_pi0_align import (
     resolve_weights_file,
 )
 from sam3d.train.presets import TINY_TOKENIZER, TrainConfig
+from sam3d.train.sampling import EpochSampler, SeededItems, color_jitter
+from sam3d.train.store_checks import (
+    check_store,
+    dataset_meta_of,
+    dataset_root,
+    open_checked_store,
+    policy_cameras,
+    read_store_manifest,
+    training_episodes,
+    verify_for_training,
+)
 from sam3d.train.tiny import make_tiny_tokenizer
 
 

@@ -120,7 +120,7 @@ def layer_image_tokens(policy, batch: dict[str, Any], layer: int) -> tuple[torch
 
 
 def collect(
-    policy, pre, dataset, store, indices: np.ndarray, layer: int, frame_batch: int, progress=None, task=None
+    policy, pre, dataset, store, indices: np.ndarray, layer: int, frame_batch: int, progress=None
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Object-token features and targets of frames `indices` (global): (`K D_S`, `K D_T`), float32 on CPU."""
     feats, targets = [], []
@@ -143,7 +143,7 @@ def collect(
         feats.append(image[:, slots][mask_t].float().cpu())
         targets.append(torch.from_numpy(tokens))
         if progress is not None:
-            progress.advance(task, len(idx))
+            progress.advance(len(idx))
     if not feats:
         raise ProbeError("no frames to probe")
     return torch.cat(feats), torch.cat(targets)
@@ -228,11 +228,11 @@ def _frames_of(store, episodes: list[int], max_frames: int, rng: np.random.Gener
 def run(cfg: ProbeConfig) -> dict[str, Any]:
     """Probe each policy on the same split and frames; writes probe.json, probe.md and probe.png under `cfg.out`."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
-    from rich.progress import Progress
 
+    from sam3d import console
     from sam3d.device import resolve_device
-    from sam3d.train.data import StoreMismatchError, dataset_root, open_store
     from sam3d.train.eval.policy import load_policy
+    from sam3d.train.store_checks import StoreMismatchError, dataset_root, open_store
 
     if not cfg.policies:
         raise ProbeError("give at least one --policy")
@@ -269,44 +269,44 @@ def run(cfg: ProbeConfig) -> dict[str, Any]:
             raise ProbeError("no policy is a pi0_align checkpoint to take align_layer from; pass --layer")
 
     rows = []
-    with Progress() as bar:
-        for name, path, policy, pre in loaded:
-            for p in policy.parameters():
-                p.requires_grad_(False)
-            policy.eval()
-            task = bar.add_task(f"{name}: layer-{layer} features", total=len(train_idx) + len(held_idx))
-            tx, ty = collect(policy, pre, dataset, store, train_idx, layer, cfg.frame_batch, bar, task)
-            hx, hy = collect(policy, pre, dataset, store, held_idx, layer, cfg.frame_batch, bar, task)
-            fit = fit_probe(
-                tx,
-                ty,
-                hx,
-                hy,
-                hidden=cfg.hidden,
-                steps=cfg.steps,
-                lr=cfg.lr,
-                token_batch=cfg.token_batch,
-                seed=cfg.seed,
-                device=device,
-                curve_points=cfg.curve_points,
-                feature_norm=cfg.feature_norm,
-            )
-            rows.append(
-                {
-                    "name": name,
-                    "policy": str(path),
-                    "type": policy.config.type,
-                    "layer": layer,
-                    "d_student": int(tx.shape[1]),
-                    "d_teacher": int(ty.shape[1]),
-                    "train_frames": len(train_idx),
-                    "heldout_frames": len(held_idx),
-                    "train_tokens": len(tx),
-                    "heldout_tokens": len(hx),
-                    **fit,
-                }
-            )
-            del policy
+    for name, path, policy, pre in loaded:
+        for p in policy.parameters():
+            p.requires_grad_(False)
+        policy.eval()
+        n = len(train_idx) + len(held_idx)
+        with console.progress(f"{name}: layer-{layer} features", total=n, unit="frame") as bar:
+            tx, ty = collect(policy, pre, dataset, store, train_idx, layer, cfg.frame_batch, bar)
+            hx, hy = collect(policy, pre, dataset, store, held_idx, layer, cfg.frame_batch, bar)
+        fit = fit_probe(
+            tx,
+            ty,
+            hx,
+            hy,
+            hidden=cfg.hidden,
+            steps=cfg.steps,
+            lr=cfg.lr,
+            token_batch=cfg.token_batch,
+            seed=cfg.seed,
+            device=device,
+            curve_points=cfg.curve_points,
+            feature_norm=cfg.feature_norm,
+        )
+        rows.append(
+            {
+                "name": name,
+                "policy": str(path),
+                "type": policy.config.type,
+                "layer": layer,
+                "d_student": int(tx.shape[1]),
+                "d_teacher": int(ty.shape[1]),
+                "train_frames": len(train_idx),
+                "heldout_frames": len(held_idx),
+                "train_tokens": len(tx),
+                "heldout_tokens": len(hx),
+                **fit,
+            }
+        )
+        del policy
     results = {
         "store": str(cfg.cache),
         "dataset": str(root),

@@ -9,15 +9,10 @@ import pytest
 import torch
 
 from sam3d.schemas.store import StoreReader
-from sam3d.train.data import (
-    EpochSampler,
-    SeededItems,
-    StoreMismatchError,
-    TargetJoin,
-    check_store,
-    open_dataset_meta,
-)
+from sam3d.train.join import TargetJoin
 from sam3d.train.policy.modeling_pi0_align import ALIGN_MASK, ALIGN_TOKENS
+from sam3d.train.sampling import EpochSampler, SeededItems
+from sam3d.train.store_checks import StoreMismatchError, check_store, open_dataset_meta
 
 
 @pytest.fixture(scope="module")
@@ -152,7 +147,7 @@ def test_epoch_sampler_resumes_mid_epoch_and_shards_ranks():
 def test_seeded_items_make_augmentation_a_function_of_epoch_and_sample(dataset):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from sam3d.train.data import color_jitter
+    from sam3d.train.sampling import color_jitter
 
     jittered = LeRobotDataset(
         "sam3d/synthetic", root=dataset.root, video_backend="pyav", image_transforms=color_jitter()

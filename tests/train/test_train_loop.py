@@ -71,9 +71,10 @@ def test_trained_policy_has_a_lower_align_loss_than_an_untrained_one(aligned_run
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from sam3d.schemas.store import StoreReader
-    from sam3d.train.data import TargetJoin, dataset_root
+    from sam3d.train.join import TargetJoin
     from sam3d.train.policy.modeling_pi0_align import PI0AlignPolicy
     from sam3d.train.policy.processor_pi0_align import make_pi0_align_pre_post_processors
+    from sam3d.train.store_checks import dataset_root
 
     trained = PI0AlignPolicy.from_pretrained(
         aligned_run / "checkpoints" / "last" / "pretrained_model"

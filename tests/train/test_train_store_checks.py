@@ -92,7 +92,8 @@ def test_allow_incomplete_trains_on_the_finished_episodes_only(sample_store, tmp
 
 def test_checked_reader_reads_what_the_store_reader_reads_and_refuses_a_changed_pack(sample_store, tmp_path):
     from sam3d.schemas.store import StoreReader
-    from sam3d.train.data import PackReadError, open_checked_store
+    from sam3d.train.join import PackReadError
+    from sam3d.train.store_checks import open_checked_store
 
     store = _copy(sample_store, tmp_path)
     checked, plain = open_checked_store(store), StoreReader(store)
@@ -109,7 +110,7 @@ def test_checked_reader_reads_what_the_store_reader_reads_and_refuses_a_changed_
 def test_a_pack_changed_mid_run_stops_it_naming_the_pack_and_the_last_checkpoint_stays(
     sample_store, tmp_path, tiny_cfg
 ):
-    from sam3d.train.data import PackReadError
+    from sam3d.train.join import PackReadError
     from sam3d.train.loop import run
     from sam3d.train.policy.modeling_pi0_align import PI0AlignPolicy
 

@@ -8,7 +8,7 @@ checkpointing (recomputation), and also at inference. It is therefore armed only
 `forward` and keeps the first capture. At inference nothing of this runs: `select_action` and
 `predict_action_chunk` are pi0's own, and the projector is ignored (and dropped by `sam3d export`).
 
-Batch keys (joined by `sam3d.train.data.TargetJoin` in `sam3d train`'s DataLoader, or by the preprocessor's
+Batch keys (joined by `sam3d.train.join.TargetJoin` in `sam3d train`'s DataLoader, or by the preprocessor's
 `AlignTargetJoinStep` under `lerobot-train --policy.align_store=DIR`; named `observation.*` so lerobot's
 preprocessor keeps them): `observation.align.mask` `B V L` bool, the target object's tokens per aligned camera
 (V = len(align_cameras), store order); `observation.align.tokens` `K D_T`, K = mask.sum(), in
@@ -18,8 +18,8 @@ pads them with -1 images and a False mask) and frames whose mask is empty contri
 joined batch gives 0, not NaN. `align_alpha = 0` trains plain pi0 and needs no targets.
 
 Built by lerobot's `make_policy` (which passes the dataset's metadata) with `align_store` set, the policy
-first checks the store against its journal and against itself and the dataset (`sam3d.train.data.
-prepare_store`), before the model is built and before step 1.
+first checks the store against its journal and against itself and the dataset (`sam3d.train.
+store_checks.prepare_store`), before the model is built and before step 1.
 """
 
 from __future__ import annotations
@@ -84,7 +84,7 @@ class PI0AlignPolicy(PI0Policy):
     def __init__(self, config: PI0AlignConfig, dataset_meta=None, **kwargs):
         if config.align_store and dataset_meta is not None:
             # Built for training by lerobot's factory: the store must verify and fit before anything heavy.
-            from sam3d.train.data import prepare_store
+            from sam3d.train.store_checks import prepare_store
 
             prepare_store(config.align_store, config, dataset_meta, verify=config.align_verify)
         # A tiny config needs lerobot's hard-coded sizes swapped while pi0 is built (train/tiny.py).

@@ -53,7 +53,8 @@ class AlignTargetJoinStep(ProcessorStep):
         if index is None:
             return transition
         if self._join is None:
-            from sam3d.train.data import TargetJoin, open_checked_store
+            from sam3d.train.join import TargetJoin
+            from sam3d.train.store_checks import open_checked_store
 
             self._join = TargetJoin(open_checked_store(self.align_store))
         from sam3d.train.policy.modeling_pi0_align import ALIGN_MASK, ALIGN_TOKENS
