@@ -27,7 +27,7 @@ _EXPORTS = {
     "EpisodeTargets": "step",
     "TeacherStep": "step",
     "TeacherTokens": "step",
-    "TargetConfig": "teacher",
+    "TargetConfig": "config",
     "Teacher": "teacher",
     "TeacherInputError": "teacher",
     "TeacherTargets": "teacher",

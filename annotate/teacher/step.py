@@ -16,7 +16,8 @@ from typing import Any, ClassVar, Protocol
 import numpy as np
 
 from sam3d.annotate.pipeline.step import EpisodeWork, StepOutput, step_record
-from sam3d.annotate.teacher.teacher import TargetConfig, Teacher, TeacherInputError
+from sam3d.annotate.teacher.config import TargetConfig
+from sam3d.annotate.teacher.teacher import Teacher, TeacherInputError
 from sam3d.schemas import codec
 from sam3d.schemas.manifest import StepRecord, StudentGrid, TeacherSpec
 

@@ -12,7 +12,8 @@ square, zero-padded, resized to 518), through the RGB branch's DINOv2 and SAM 3D
 binary mask crop, `projection_nets.1`), combined per token by concatenation. The global and register
 tokens are dropped, the 37 x 37 grid is resampled onto the student's cells (geometry in
 `sam3d.annotate.teacher.geometry`), L2-normalised per token, object tokens only. Preset `dinov2-full` is the
-full-frame DINOv2 baseline (the targets of format-1.0 stores).
+full-frame DINOv2 baseline (the targets of format-1.0 stores). `TargetConfig` and the presets are in
+`config.py`.
 
 On the model's device: the batch's frames (and masks) go over once, as uint8; the crop, resize and
 normalisation, the network, the resampling and the token selection run there, and only the object tokens
@@ -21,18 +22,17 @@ come back. Frames without object tokens never reach the network.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
 from sam3d.annotate.teacher.arch import TeacherModel
+from sam3d.annotate.teacher.config import TargetConfig
 from sam3d.annotate.teacher.geometry import Resampling, Window, crop_window, full_window, resampling
 from sam3d.annotate.teacher.weights import TeacherError, TeacherInfo, load_teacher_model
 from sam3d.schemas.manifest import StudentGrid, TeacherSpec
@@ -41,56 +41,11 @@ from sam3d.schemas.manifest import StudentGrid, TeacherSpec
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
-InputMode = Literal["full", "crop"]
-Inputs = Literal["image", "image+mask"]
-# Named target settings: `sam3d` = SAM 3D's own view (the default), `dinov2-full` = the full-frame DINOv2
-# baseline (what every format-1.0 store holds). A preset sets input_mode, inputs and projection.
-TARGET_PRESETS: dict[str, dict] = {
-    "sam3d": {"input_mode": "crop", "inputs": "image", "projection": True},
-    "dinov2-full": {"input_mode": "full", "inputs": "image", "projection": False},
-}
-
 
 class TeacherInputError(ValueError):
     """Frames, masks or token masks that do not fit together; the message names the frame."""
 
     exit_code = 2
-
-
-@dataclass(frozen=True)
-class TargetConfig:
-    """How targets are made (recorded in the manifest's TeacherSpec and the step's config). `preset`, when
-    given, sets `input_mode`, `inputs` and `projection` to its values (`TARGET_PRESETS`)."""
-
-    input_mode: InputMode = "crop"
-    inputs: Inputs = "image"
-    projection: bool = True  # SAM 3D's learned projection + idx_emb on top of the DINOv2 tokens
-    antialias: bool = False  # antialiased bilinear resize from 37 x 37 to 16 x 16
-    crop_factor: float = 1.2  # SAM 3D's box_size_factor (crop mode)
-    batch_size: int = 16  # images per teacher forward
-    preset: str | None = None
-
-    def __post_init__(self) -> None:
-        if self.preset is not None:
-            if self.preset not in TARGET_PRESETS:
-                raise ValueError(
-                    f"unknown teacher preset {self.preset!r}; choose from {sorted(TARGET_PRESETS)}"
-                )
-            for k, v in TARGET_PRESETS[self.preset].items():
-                object.__setattr__(self, k, v)
-        if self.input_mode not in ("full", "crop"):
-            raise ValueError(f"input_mode must be 'full' or 'crop', got {self.input_mode!r}")
-        if self.inputs not in ("image", "image+mask"):
-            raise ValueError(f"inputs must be 'image' or 'image+mask', got {self.inputs!r}")
-        if self.batch_size < 1:
-            raise ValueError("batch_size must be >= 1")
-
-    @property
-    def needs_masks(self) -> bool:
-        return self.input_mode == "crop" or self.inputs == "image+mask"
-
-    def replace(self, **changes) -> TargetConfig:
-        return dataclasses.replace(self, **changes)
 
 
 @dataclass(frozen=True)
