@@ -1,7 +1,8 @@
 """The default targets are SAM 3D's own view of the object. A SAM 3D-layout `ss_generator.ckpt` with random
 weights (RGB and mask branches, both projection nets, idx_emb) is converted with `sam3d teacher convert`,
 and every target mode is compared with a reference written here, independently of the project's modules:
-SAM 3D's crop (`compute_mask_bbox` + torchvision's crop, pad and Resize), timm's ViT, LayerNorm + SwiGLU
+SAM 3D's crop (`compute_mask_bbox` + torchvision's crop, pad and Resize), DINOv2 as torch hub defines it
+(`dinov2_reference`, plain torch, not the timm class the teacher runs), LayerNorm + SwiGLU
 + idx_emb, and the resample to the student's cells by `grid_sample` at the cells' frame positions."""
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import torch
 import torch.nn.functional as F
 import torchvision.transforms as T
 import torchvision.transforms.functional as TF
+from dinov2_reference import dinov2_patch_tokens, hub_weights
 from safetensors.torch import load_file
 from typer.testing import CliRunner
 
@@ -26,32 +28,14 @@ from sam3d.schemas.manifest import StudentGrid, TokenMaskRule
 P = "_base_models.condition_embedder."
 MEAN, STD = (0.485, 0.456, 0.406), (0.229, 0.224, 0.225)
 DIM, HIDDEN, G = 64, 256, 37
+HEADS = 2  # the tiny preset's, which the conversion below is held to
 GRID = StudentGrid()
 
 
-def _vit(seed: int):
-    from timm.models.vision_transformer import VisionTransformer
-
-    m = VisionTransformer(
-        img_size=518, patch_size=14, embed_dim=DIM, depth=2, num_heads=2, init_values=1.0,
-        reg_tokens=4, no_embed_class=True, num_classes=0,
-    )  # fmt: skip
-    gen = torch.Generator().manual_seed(seed)
-    with torch.no_grad():
-        for p in m.parameters():
-            p.copy_(torch.randn(p.shape, generator=gen) / (p[0].numel() ** 0.5 if p.dim() >= 2 else 4.0))
-        m.cls_token.copy_(torch.round(m.cls_token * 256) / 256)  # folds back into timm's exactly
-    return m.eval()
-
-
-def _hub(vit) -> dict:
-    """timm names -> torch hub DINOv2's (a CLS position in pos_embed, register_tokens, mask_token)."""
-    sd = {k: v.clone() for k, v in vit.state_dict().items()}
-    cls_pos = torch.zeros(1, 1, DIM)
-    hub = {k: v for k, v in sd.items() if k not in ("reg_token", "cls_token", "pos_embed")}
-    hub |= {"register_tokens": sd["reg_token"], "cls_token": sd["cls_token"] - cls_pos}
-    hub |= {"pos_embed": torch.cat([cls_pos, sd["pos_embed"]], 1), "mask_token": torch.zeros(1, DIM)}
-    return hub
+def _backbone(seed: int) -> dict:
+    """Random DINOv2-reg weights under torch hub's names (a CLS position in pos_embed, register_tokens,
+    mask_token), at the real 518 px / 37 x 37 geometry: what SAM 3D's checkpoint nests under `backbone.`."""
+    return hub_weights(dim=DIM, depth=2, grid=G, seed=seed)
 
 
 def _proj(seed: int) -> dict:
@@ -68,14 +52,15 @@ def _proj(seed: int) -> dict:
 
 @pytest.fixture(scope="module")
 def sam3d(tmp_path_factory):
-    """(converted teacher folder, the reference parts: image ViT, mask ViT, projections, idx_emb)."""
+    """(converted teacher folder, the reference parts: image and mask backbones' hub weights, projections,
+    idx_emb)."""
     root = tmp_path_factory.mktemp("sam3d_ckpt")
-    img, msk = _vit(1), _vit(2)
+    img, msk = _backbone(1), _backbone(2)
     projs = [_proj(3), _proj(4), _proj(5)]
     idx = torch.randn(3, DIM, generator=torch.Generator().manual_seed(6))
     sd = {}
-    for i, vit in enumerate((img, msk)):
-        sd |= {f"{P}module_list.{i}.backbone.{k}": v for k, v in _hub(vit).items()}
+    for i, backbone in enumerate((img, msk)):
+        sd |= {f"{P}module_list.{i}.backbone.{k}": v for k, v in backbone.items()}
     sd[P + "module_list.2.patch_embed.weight"] = torch.randn(8, 3)  # the point map's: not used
     for i, p in enumerate(projs):
         sd |= {f"{P}projection_nets.{i}.{k}": v for k, v in p.items()}
@@ -129,9 +114,10 @@ def _sam3d_input(x: torch.Tensor, box, nearest: bool) -> torch.Tensor:
 
 
 def _branch(parts, branch: str, x: torch.Tensor, group: int | None) -> torch.Tensor:
-    """timm ViT -> patch tokens (CLS + 4 registers dropped); with a group, LayerNorm + SwiGLU + idx_emb."""
+    """DINOv2's patch tokens (CLS and the 4 registers dropped; `dinov2_reference`, not the teacher's timm);
+    with a group, LayerNorm + SwiGLU + idx_emb."""
     with torch.no_grad():
-        t = parts[branch].forward_features(x[None])[0, 5:]
+        t = dinov2_patch_tokens(parts[branch], x[None], heads=HEADS)[0]
         if group is not None:
             p = parts["proj"][0 if branch == "image" else 1]
             n = F.layer_norm(t, (DIM,), p["0.weight"], p["0.bias"], eps=1e-5)
@@ -252,7 +238,7 @@ def test_convert_keeps_both_branches_and_stores_identical_backbones_once(tmp_pat
     # A checkpoint whose two backbones are bit-identical (SAM 3D freezes both from one DINOv2).
     sd = {}
     for i in (0, 1):
-        sd |= {f"{P}module_list.{i}.backbone.{k}": v for k, v in _hub(parts["image"]).items()}
+        sd |= {f"{P}module_list.{i}.backbone.{k}": v for k, v in parts["image"].items()}
     for i in (0, 1):
         sd |= {f"{P}projection_nets.{i}.{k}": v for k, v in parts["proj"][i].items()}
     sd[P + "idx_emb"] = parts["idx"]
