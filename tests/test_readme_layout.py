@@ -1,4 +1,4 @@
-"""The README's folder table and architecture table name what is in the tree."""
+"""docs/architecture.md's folder table and "where to start reading" table name what is in the tree."""
 
 from __future__ import annotations
 
@@ -6,15 +6,15 @@ import re
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-README = (ROOT / "README.md").read_text()
+ARCHITECTURE = (ROOT / "docs" / "architecture.md").read_text()
 
 
 def _section(start: str, end: str) -> str:
-    return README[README.index(start) : README.index(end, README.index(start))]
+    return ARCHITECTURE[ARCHITECTURE.index(start) : ARCHITECTURE.index(end, ARCHITECTURE.index(start))]
 
 
 def test_folder_table_matches_the_top_level_folders():
-    table = _section("| folder | import name |", "**Architecture.**")
+    table = _section("| folder | import name |", "## The step abstraction")
     named = set(re.findall(r"^\| `([\w-]+)/` \|", table, flags=re.M))
     on_disk = {
         p.name
@@ -26,13 +26,13 @@ def test_folder_table_matches_the_top_level_folders():
 
 
 def test_every_path_the_layout_names_exists():
-    text = _section("| folder | import name |", "## Commands")
+    text = _section("| folder | import name |", "## Steps")
     paths = set(re.findall(r"`((?:sam3d|annotate|schemas|train|tests)/[\w/]+(?:\.py)?)`", text))
     missing = sorted(p for p in paths if not (ROOT / p).exists())
     assert not missing, missing
     # The architecture table: "then" files are named relative to the "open first" file's package.
     rows = re.findall(
-        r"^\| [^|]+ \| `([\w/]+\.py)`[^|]* \| ([^|]+) \|$", _section("| stage |", "## Commands"), re.M
+        r"^\| [^|]+ \| `([\w/]+\.py)`[^|]* \| ([^|]+) \|$", _section("| stage |", "## Steps"), re.M
     )
     assert len(rows) >= 9
     for first, then in rows:

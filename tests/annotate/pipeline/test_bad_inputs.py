@@ -1,6 +1,6 @@
 """Bad input to `sam3d annotate`: each kind gets a clear message naming the file / episode / frame, a
 non-zero exit, and leaves the output folder either untouched or a store `sam3d verify` calls complete (0)
-or resumable (3), never corrupt (1). The README's annotate section lists the same kinds."""
+or resumable (3), never corrupt (1). docs/annotate.md's bad-input table lists the same kinds."""
 
 from __future__ import annotations
 
@@ -304,9 +304,9 @@ def test_mapping_file_missing(tmp_path, tiny_bag):
     assert not out.exists()
 
 
-def test_the_readme_lists_every_kind():
-    readme = (Path(__file__).resolve().parents[3] / "README.md").read_text()
-    section = readme.split("<!-- section:annotate -->")[1].split("<!-- /section:annotate -->")[0]
+def test_the_docs_list_every_kind():
+    page = (Path(__file__).resolve().parents[3] / "docs" / "annotate.md").read_text()
+    section = page.split("## Bad input")[1].split("\n## ")[0]
     kinds = [line for line in section.splitlines() if line.startswith("| ") and line[2:4].strip().isdigit()]
     assert len(kinds) >= 15
     assert np.all(np.diff([int(k.split("|")[1]) for k in kinds]) == 1)
