@@ -40,13 +40,13 @@ else
 reproduce-libero: the paper's LIBERO result (Table 1). Output in $OUT. Prerequisites:
   - GPUs: annotation runs on any CUDA GPU (hours on one H100 for LIBERO's 547k camera-frames); training is
     openpi's pi0_libero recipe (batch 32, 30k steps, bf16, full fine-tuning: >= 80 GB per GPU, or several
-    GPUs with FSDP; see README "train"); evaluation renders on the CPU (EGL) or GPU.
+    GPUs with FSDP; see docs/train.md); evaluation renders on the CPU (EGL) or GPU.
   - the dataset: LIBERO_DATASET=$DATASET (a local LeRobot v3 root, or the hub id, downloaded beforehand:
     huggingface-cli download --repo-type dataset lerobot/libero).
   - weights, downloaded or local: pi0 base (lerobot/pi0_base), SAM2.1 (facebook/sam2.1-hiera-large),
     Grounding DINO (IDEA-Research/grounding-dino-base), and SAM 3D's teacher converted once with
     \`sam3d teacher convert\` from facebook/sam-3d-objects' ss_generator.ckpt: SAM3D_TEACHER=<folder>.
-  - the libero extra and headless GL libraries (make install; see README "eval").
+  - the libero extra and headless GL libraries (make install; see docs/eval.md).
 MSG
   if [ -z "$TEACHER" ]; then
     echo "error: set SAM3D_TEACHER to the converted SAM 3D teacher folder (sam3d teacher convert)" >&2

@@ -67,7 +67,7 @@ class InspectReport:
         header = [
             f"sam3d ingest mapping proposed by `sam3d ingest inspect` for {self.path}",
             "Check every table, edit what is wrong, then: sam3d ingest convert SRC --mapping THIS --out DIR",
-            "Reference: the README section on `sam3d ingest` (keys, split modes, sync options).",
+            "Reference: docs/ingest.md (keys, split modes, sync options).",
         ]
         return render_mapping(self.proposal, header, self.proposal_notes) if self.proposal else ""
 
