@@ -16,6 +16,7 @@ import numpy as np
 from sam3d.annotate.grounding.instances import Detection
 from sam3d.annotate.grounding.models import (
     CallStats,
+    LoadedModel,
     ModelLoadError,
     inference_context,
     load_pretrained_strict,
@@ -45,16 +46,11 @@ def grounding_prompt(phrase: str) -> str:
 
 
 @dataclass
-class GroundingDinoDetector:
+class GroundingDinoDetector(LoadedModel):
     """`GroundingDinoForObjectDetection` + its processor, loaded once (see `load_detector` below)."""
 
     model: Any
     processor: Any
-    model_id: str
-    weights_sha256: str
-    device: str = "cpu"
-    dtype: Any = None
-    batch_size: int = 16
     stats: CallStats = field(default_factory=CallStats)
 
     def _phrase_positions(self, input_ids) -> np.ndarray:
@@ -232,12 +228,6 @@ def load_detector(
     model = load_pretrained_strict(GroundingDinoForObjectDetection, folder, "detector", torch_dtype, dev)
     with quiet_transformers():
         processor = GroundingDinoProcessor.from_pretrained(folder.folder)
-    return GroundingDinoDetector(
-        model=model,
-        processor=processor,
-        model_id=folder.model_id,
-        weights_sha256=folder.weights_sha256(),
-        device=dev,
-        dtype=torch_dtype,
-        batch_size=batch_size,
+    return GroundingDinoDetector.from_folder(
+        folder, dev, torch_dtype, batch_size, model=model, processor=processor
     )

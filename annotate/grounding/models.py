@@ -20,7 +20,7 @@ import os
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Self
 
 from sam3d.device import resolve_device, resolve_dtype
 from sam3d.errors import UserError
@@ -69,6 +69,30 @@ class ModelFolder:
         if len(digests) == 1:
             return digests[0]
         return sha256_bytes("".join(digests).encode())
+
+
+@dataclass(kw_only=True)
+class LoadedModel:
+    """What every loaded model wrapper (`detect.GroundingDinoDetector`, `segment.Sam2Segmenter`) holds
+    besides its models and processors: where the weights came from and how they run."""
+
+    model_id: str  # as the user gave it (hub id or path)
+    weights_sha256: str  # `ModelFolder.weights_sha256`
+    device: str = "cpu"
+    dtype: Any = None  # the torch dtype of the weights; None: float32
+    batch_size: int = 16  # frames per forward pass
+
+    @classmethod
+    def from_folder(cls, folder: ModelFolder, device: str, dtype, batch_size: int, **models: Any) -> Self:
+        """The wrapper of `models` loaded from `folder`, on `open_checkpoint`'s device and dtype."""
+        return cls(
+            **models,
+            model_id=folder.model_id,
+            weights_sha256=folder.weights_sha256(),
+            device=device,
+            dtype=dtype,
+            batch_size=batch_size,
+        )
 
 
 def _looks_like_hub_id(text: str) -> bool:

@@ -19,6 +19,7 @@ import numpy as np
 from sam3d.annotate.grounding.instances import Box
 from sam3d.annotate.grounding.models import (
     CallStats,
+    LoadedModel,
     inference_context,
     load_pretrained_strict,
     open_checkpoint,
@@ -69,18 +70,13 @@ def upsample_masks(low_res, sizes: Sequence[tuple[int, int]], threshold: float =
 
 
 @dataclass
-class Sam2Segmenter:
+class Sam2Segmenter(LoadedModel):
     """Both SAM2.1 models and their processors, loaded once from one checkpoint (`load_segmenter`)."""
 
     image_model: Any
     image_processor: Any
     video_model: Any
     video_processor: Any
-    model_id: str
-    weights_sha256: str
-    device: str = "cpu"
-    dtype: Any = None
-    batch_size: int = 16
     image_stats: CallStats = field(default_factory=CallStats)
     video_stats: CallStats = field(default_factory=CallStats)
 
@@ -292,14 +288,13 @@ def load_segmenter(
     with quiet_transformers():
         image_processor = Sam2Processor.from_pretrained(folder.folder)
         video_processor = Sam2VideoProcessor.from_pretrained(folder.folder)
-    return Sam2Segmenter(
+    return Sam2Segmenter.from_folder(
+        folder,
+        dev,
+        torch_dtype,
+        batch_size,
         image_model=image_model,
         image_processor=image_processor,
         video_model=video_model,
         video_processor=video_processor,
-        model_id=folder.model_id,
-        weights_sha256=folder.weights_sha256(),
-        device=dev,
-        dtype=torch_dtype,
-        batch_size=batch_size,
     )
