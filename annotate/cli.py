@@ -15,6 +15,7 @@ from pathlib import Path
 
 import typer
 
+from sam3d import console
 from sam3d.annotate.pipeline.config import AnnotateConfig
 from sam3d.annotate.pipeline.plan import EpisodeRange, Shard
 from sam3d.annotate.subtasks.cli import LLM_HELP
@@ -115,14 +116,25 @@ def annotate_cmd(**options) -> None:
     raise typer.Exit(main(cfg))
 
 
+def log_path(cfg: AnnotateConfig) -> Path:
+    """Where the libraries' output of a run goes: DIR/annotate/annotate.log, in the run's records folder
+    (working state a resume accepts, left out of the store's size)."""
+    from sam3d.annotate.pipeline.summary import RECORDS_DIR
+
+    return Path(cfg.out) / RECORDS_DIR / "annotate.log"
+
+
 def main(cfg: AnnotateConfig) -> int:
     """Run and map errors to exit codes, printing each as one clear line (no traceback for user errors)."""
     from sam3d.annotate.pipeline.run import run
+    from sam3d.annotate.pipeline.summary import SUMMARY
 
     try:
-        result = run(cfg, echo=typer.echo)
+        # A dry run's estimate is its result; a run's lines are progress, its last line says where it went.
+        with console.library_log(log_path(cfg)):
+            result = run(cfg, echo=console.result if cfg.dry_run else console.say)
     except KeyboardInterrupt:
-        typer.echo(f"interrupted; rerun the same command to resume from {cfg.out}", err=True)
+        console.warn(f"interrupted; rerun the same command to resume from {cfg.out}")
         return EXIT_INTERRUPTED
     except Exception as e:  # noqa: BLE001 - a user error gets its exit code; anything else re-raises
         code = exit_code_of(e)
@@ -135,6 +147,11 @@ def main(cfg: AnnotateConfig) -> int:
     if cfg.dry_run:
         return 0
     code = result["verify"]
+    verdict = {0: "complete", 3: "incomplete (resumable)", 1: "CORRUPT"}[code]
+    console.result(
+        f"store: {cfg.out} ({verdict}, {result['episodes']}/{result['episodes_planned']} episodes); "
+        f"summary {Path(cfg.out) / SUMMARY}; library output {log_path(cfg)}"
+    )
     if code == 0 or (code == 3 and cfg.shard.world > 1):  # other shards still at work
         return 0
     return EXIT_FAILED
@@ -148,9 +165,8 @@ def _verify_after_error(cfg: AnnotateConfig) -> None:
 
     report = verify_store(cfg.out)
     verdict = {0: "complete", 3: "incomplete (resumable)", 1: "CORRUPT"}[report.exit_code]
-    typer.echo(
-        f"sam3d verify {cfg.out}: {verdict} ({report.episodes_done}/{report.episodes_planned} episodes)",
-        err=True,
+    console.warn(
+        f"sam3d verify {cfg.out}: {verdict} ({report.episodes_done}/{report.episodes_planned} episodes)"
     )
     if report.exit_code == 3:
-        typer.echo("fix the cause and rerun the same command: it resumes from the journal", err=True)
+        console.warn("fix the cause and rerun the same command: it resumes from the journal")

@@ -6,11 +6,14 @@ annotation code (no teacher, detector or LLM) and `sam3d --help` stays fast.
 
 from __future__ import annotations
 
+import functools
 import importlib
 
 import click
 import typer
 from typer.core import TyperGroup
+
+from sam3d import console
 
 # name -> (module, attribute, short help). The attribute is a typer.Typer app (a command group or a
 # single command) or a click command.
@@ -82,7 +85,46 @@ class LazyGroup(TyperGroup):
         cmd.params = [p for p in cmd.params if p.name not in ("install_completion", "show_completion")]
         cmd.short_help = cmd.short_help or short_help
         _plain_help(cmd)
+        _add_quiet(cmd)
         return cmd
+
+
+def _add_quiet(cmd: click.Command) -> None:
+    """Give every leaf command `--quiet` (the console's quiet mode for the duration of the command): one
+    option written once, here, instead of in each command. A command with its own `quiet` option
+    (`sam3d verify`) keeps it, and it sets the console's quiet mode too."""
+    if hasattr(cmd, "commands"):  # a group (Typer's own click classes: not `click.Group`)
+        for sub in cmd.commands.values():
+            _add_quiet(sub)
+        return
+    if cmd.callback is None or getattr(cmd.callback, "_sam3d_quiet", False):
+        return
+    own = any(p.name == "quiet" for p in cmd.params)
+    if not own:
+        cmd.params.append(_quiet_option())
+    callback = cmd.callback
+
+    def quiet_callback(*args, **kwargs):
+        quiet = kwargs["quiet"] if own else kwargs.pop("quiet", False)
+        console.set_quiet(quiet)
+        try:
+            return callback(*args, **kwargs)
+        finally:
+            console.set_quiet(False)
+
+    quiet_callback._sam3d_quiet = True  # type: ignore[attr-defined]
+    functools.update_wrapper(quiet_callback, callback)
+    cmd.callback = quiet_callback
+
+
+def _quiet_option():
+    """A fresh `--quiet` flag, made by Typer (whose vendored click classes a command's options must be)."""
+    probe = typer.Typer()
+
+    @probe.command()
+    def _probe(quiet: bool = typer.Option(False, "--quiet", help=console.QUIET_HELP)) -> None: ...
+
+    return next(p for p in typer.main.get_command(probe).params if p.name == "quiet")
 
 
 def _plain_help(cmd: click.Command) -> None:

@@ -1,7 +1,7 @@
 """The CLI core every command shares: one way to fail, one mapping from error to exit code, the options
 several commands take, and a config built from a command's options.
 
-A command is only a shell (STYLE.md 6): its options are named as the fields of the frozen config they set
+A command is only a shell (docs/development.md, "Code style"): its options are named as the fields of the frozen config they set
 and take their defaults from it, so an option's name, default and help are each written once; the
 command builds the config with `config_from` and calls a pure `run`, inside `user_errors()`.
 """
@@ -21,11 +21,14 @@ from sam3d.errors import EXIT_BAD_INPUT, exit_code_of
 
 
 def fail(message_or_error: str | BaseException, code: int | None = None) -> typer.Exit:
-    """Print `error: MESSAGE` on stderr (red on a terminal) and return the `typer.Exit` to raise: `code`,
-    else the error's own exit code, else 2 (bad input)."""
+    """Print `error: MESSAGE` on stderr (red on a terminal; also with --quiet, and on the terminal while
+    library output goes to a log) and return the `typer.Exit` to raise: `code`, else the error's own exit
+    code, else 2 (bad input)."""
+    from sam3d import console
+
     if code is None:
         code = exit_code_of(message_or_error) if isinstance(message_or_error, BaseException) else None
-    typer.secho(f"error: {message_or_error}", err=True, fg=typer.colors.RED)
+    console.error(str(message_or_error))
     return typer.Exit(EXIT_BAD_INPUT if code is None else code)
 
 

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import typer
 
+from sam3d import console
 from sam3d.schemas.fileio import atomic_write
 from sam3d.schemas.manifest import Manifest
 from sam3d.schemas.records import EpisodeSubtasks, FrameRow, JournalEntry, SubtaskSpec
@@ -41,7 +42,7 @@ def export(
         schema["$schema"] = "https://json-schema.org/draft/2020-12/schema"
         path = out_dir / f"{name}.schema.json"
         atomic_write(path, json.dumps(schema, indent=2) + "\n")
-        typer.echo(f"wrote {path}")
+    console.result(f"wrote {len(SCHEMAS)} JSON Schema files to {out_dir}: {', '.join(SCHEMAS)}")
 
 
 verify_app = typer.Typer()
@@ -58,19 +59,18 @@ def verify(
     """Check STORE against the contract and print every problem with its path.
 
     Exit code 0: complete; 3: incomplete but consistent (resume the annotate run); 1: corrupt."""
-    from rich.progress import Progress
-
     from sam3d.schemas.verify import verify_store
 
-    with Progress(transient=True, disable=quiet) as bar:
-        task = bar.add_task("verifying episodes", total=None)
+    # No output folder to log library output into: it is discarded. --quiet is also the console's
+    # quiet mode (sam3d.cli sets it from this option).
+    with console.library_log(None), console.progress("verifying", unit="episode", transient=True) as bar:
         report = verify_store(
-            store, checksums=checksums, progress=lambda n, t: bar.update(task, completed=n, total=t)
+            store, checksums=checksums, progress=lambda n, t: bar.update(completed=n, total=t)
         )
     for p in report.problems:
-        typer.echo(str(p), err=True)
+        console.warn(str(p))
     verdict = {0: "complete", 3: "incomplete (resumable)", 1: "CORRUPT"}[report.exit_code]
-    typer.echo(
+    console.result(
         f"{store}: {verdict}: {report.episodes_done}/{report.episodes_planned} episodes done, "
         f"{report.rows} rows, {report.tokens} object tokens, {len(report.problems)} problem(s)"
     )

@@ -15,6 +15,7 @@ from typing import Annotated
 
 import typer
 
+from sam3d import console
 from sam3d.shell import user_errors
 from sam3d.train.presets import TrainConfig
 
@@ -152,16 +153,22 @@ def train(
         with user_errors():
             args, notes = lerobot_command(cfg)
         for note in notes:
-            typer.echo(f"note: {note}", err=True)
-        typer.echo(format_command(args))
+            console.warn(f"note: {note}")
+        console.result(format_command(args))
         return
 
     from sam3d.train.loop import run
 
-    with user_errors():
+    rank = os.environ.get("RANK", "0")
+    # The libraries' output (lerobot, transformers, accelerate, warnings) goes to the run folder.
+    log = Path(cfg.out) / ("train.log" if rank == "0" else f"train.rank{rank}.log")
+    with user_errors(), console.library_log(log):
         run_dir = run(cfg)
-    if os.environ.get("RANK", "0") == "0":  # one line under torchrun, not one per process
-        typer.echo(f"trained {cfg.steps} steps: {run_dir}")
+    if rank == "0":  # one line under torchrun, not one per process
+        console.result(
+            f"trained {cfg.steps} steps: {run_dir} (checkpoints/, metrics.jsonl, loss_curve.png; "
+            f"library output {log.name})"
+        )
 
 
 @export_app.command("export")
@@ -182,6 +189,7 @@ def export(
     """Write a plain lerobot pi0 checkpoint (projector dropped) that PI0Policy.from_pretrained loads."""
     from sam3d.train.export import ExportConfig, run
 
-    with user_errors():
+    # The checkpoint folder holds only what lerobot loads: the libraries' output is discarded.
+    with user_errors(), console.library_log(None):
         path = run(ExportConfig(checkpoint=str(checkpoint), out=str(out), ema=ema, overwrite=overwrite))
-    typer.echo(f"exported plain pi0: {path}")
+    console.result(f"exported plain pi0: {path}")

@@ -3,13 +3,14 @@ calls a pure function; heavy imports happen inside the commands)."""
 
 from __future__ import annotations
 
-import sys
+import contextlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
+from sam3d import console
 from sam3d.annotate.ingest.convert import ConvertConfig
 from sam3d.schemas.fileio import atomic_write
 from sam3d.shell import command_from, user_errors
@@ -63,34 +64,34 @@ def inspect_cmd(
 
 
 def run_inspect(config: InspectConfig) -> None:
-    import json
+    """The report (a table that is never wrapped, or JSON) is the result; library output is discarded
+    (there is no output folder to log it in); with --json off a terminal there are no progress lines."""
+    with console.library_log(None):
+        _run_inspect(config)
 
-    from rich.console import Console
+
+def _run_inspect(config: InspectConfig) -> None:
+    import json
 
     from sam3d.annotate.ingest import detect_format
     from sam3d.annotate.ingest.base import IngestError
 
-    # Progress and messages on stderr: stdout holds the report only (a table that is never wrapped, or JSON).
-    err = Console(stderr=True, highlight=False)
     kind = detect_format(config.file)
     if kind != "ros":
         summary = _inspect_dataset(config.file)
         if config.mapping_out:
             raise IngestError("a LeRobot or CALVIN input needs no mapping; nothing written", file=config.file)
-        typer.echo(json.dumps(summary, indent=1) if config.json else _dataset_line(summary))
+        console.result(json.dumps(summary, indent=1) if config.json else _dataset_line(summary))
         return
-    from rich.progress import Progress, SpinnerColumn, TextColumn
-
     from sam3d.annotate.ingest.inspect import inspect_path, report_json, table_lines
 
-    with Progress(
-        SpinnerColumn(),
-        TextColumn("{task.description} {task.completed} messages"),
-        console=err,
-        transient=True,
-    ) as bar:
-        task = bar.add_task("reading", total=None)
-        report = inspect_path(config.file, progress=lambda: bar.advance(task))
+    reading = (
+        contextlib.nullcontext(console.Bar("reading", None, "messages"))
+        if config.json and not console.is_terminal()
+        else console.progress("reading", unit="messages", transient=True)
+    )
+    with reading as bar:
+        report = inspect_path(config.file, progress=bar.advance)
     out = Path(config.mapping_out) if config.mapping_out else None
     if out is not None:
         if report.proposal is None:
@@ -98,7 +99,7 @@ def run_inspect(config: InspectConfig) -> None:
         if out.exists() and not config.overwrite:
             raise IngestError("mapping file exists (pass --overwrite to replace it)", file=out)
     if config.json:
-        typer.echo(json.dumps(report_json(report), indent=1))
+        console.result(json.dumps(report_json(report), indent=1))
     else:
         lines = [f"{config.file}  ({report.duration_s:.2f} s, {report.message_count} messages)", ""]
         lines += table_lines(report)
@@ -107,15 +108,14 @@ def run_inspect(config: InspectConfig) -> None:
             lines.append("no camera topic found: no mapping proposed")
         elif out is None:
             lines += ["", "proposed mapping (write it with --mapping-out M.toml):"]
-        typer.echo("\n".join(lines))
         if report.proposal is not None and out is None:
-            sys.stdout.write(report.mapping_text())
+            lines.append(report.mapping_text().rstrip("\n"))
+        console.result("\n".join(lines))
     if out is not None:
         atomic_write(out, report.mapping_text())
-        err.print(
+        console.result(
             f"wrote the proposed mapping to {out}: check it, then `sam3d ingest convert {config.file} "
-            f"--mapping {out} --out DIR`",
-            soft_wrap=True,
+            f"--mapping {out} --out DIR`"
         )
 
 
@@ -190,41 +190,31 @@ def convert_cmd(**options) -> None:
 
 
 def run_convert(config: ConvertConfig) -> None:
-    from rich.console import Console
-    from rich.markup import escape
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
+    """Convert with one progress line (frames, the episode being written); the encoders' and lerobot's
+    output goes to OUT/convert.log."""
     from sam3d.annotate.ingest.convert import run
 
-    console = Console()
-    with Progress(
-        TextColumn("{task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TextColumn("frames"),
-        TimeElapsedColumn(),
-        console=console,
-    ) as bar:
-        task = bar.add_task("episode 0", total=None)
+    with (
+        console.library_log(Path(config.out) / "convert.log"),
+        console.progress("converting", unit="frames") as bar,
+    ):
         state = {"n": 0}
 
         def on_episode(ep) -> None:
             state["n"] += 1
-            bar.update(task, description=f"episode {state['n']}")
+            bar.update(status=f"episode {state['n']}")
 
-        report = run(config, on_frame=lambda n: bar.advance(task, n), on_episode=on_episode)
+        report = run(config, on_frame=bar.advance, on_episode=on_episode)
     dropped = sum(int(e.get("dropped_ticks", 0)) for e in report.episodes)
-    console.print(
+    for s in report.skipped:
+        console.warn(f"skipped episode {s['episode_index']}: {s['reason']}")
+    console.result(
         f"wrote {len(report.episodes)} episodes, {report.frames} frames to {report.out} "
         f"({report.fps_throughput:.1f} frames/s)"
         + (
             f"; {dropped} clock ticks dropped by sync (per episode in meta/sam3d_ingest.json)"
             if dropped
             else ""
-        ),
-        highlight=False,
-    )
-    for s in report.skipped:
-        console.print(
-            f"[yellow]skipped episode {s['episode_index']}:[/] {escape(s['reason'])}", highlight=False
         )
+        + f"; library output in {Path(config.out) / 'convert.log'}"
+    )

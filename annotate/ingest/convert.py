@@ -25,6 +25,7 @@ import numpy as np
 from sam3d.annotate.ingest import open_source
 from sam3d.annotate.ingest.base import Episode, IngestError
 from sam3d.annotate.ingest.encode import FrameEncoder
+from sam3d.library_output import quiet_encoders
 from sam3d.schemas.fileio import TMP_SUFFIX, atomic_write_json, replace_dir
 
 REPORT_NAME = "sam3d_ingest.json"
@@ -79,27 +80,6 @@ def features_for(ep: Episode) -> tuple[dict, dict[str, tuple[int, int, int]]]:
             "names": list(names) if names and len(names) == dim else [f"{prefix}_{i}" for i in range(dim)],
         }
     return feats, shapes
-
-
-@contextlib.contextmanager
-def quiet_encoders():
-    """Silence FFmpeg's per-encoder statistics and datasets' per-episode progress bars while converting
-    (the command draws its own progress bar); both are restored afterwards."""
-    import av.logging
-    from datasets.utils import logging as ds_logging
-
-    level, bars = av.logging.get_level(), ds_logging.is_progress_bar_enabled()
-    av.logging.set_level(av.logging.ERROR)
-    # lerobot restores FFmpeg's own stderr logger after each video; its threshold is set here too.
-    av.logging.set_libav_level(av.logging.ERROR)
-    ds_logging.disable_progress_bar()
-    try:
-        yield
-    finally:
-        av.logging.set_level(level)
-        av.logging.set_libav_level(av.logging.INFO)  # FFmpeg's default
-        if bars:
-            ds_logging.enable_progress_bar()
 
 
 def run(

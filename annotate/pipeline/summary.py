@@ -153,11 +153,13 @@ def format_summary(s: dict[str, Any]) -> str:
 
 class Progress:
     """A rich display on a terminal: the episodes bar with elapsed time and ETA, and under it each stage's
-    rate in camera-frames per second of its own time (which stage is the bottleneck). Elsewhere (a job's
-    log file) one plain line with the same figures every `log_every` seconds."""
+    rate in camera-frames per second of its own time (which stage is the bottleneck); it stays on screen,
+    ended by a newline, when the run ends. Elsewhere (a job's log file) one plain line with the same
+    figures every `log_every` seconds (default `$SAM3D_PROGRESS_EVERY`, else 30) and one at the end.
+    Nothing with --quiet (`sam3d.console`)."""
 
-    def __init__(self, total: int, enabled: bool = True, log_every: float = 30.0, echo=print):
-        from rich.console import Console, Group
+    def __init__(self, total: int, enabled: bool = True, log_every: float | None = None, echo=print):
+        from rich.console import Group
         from rich.live import Live
         from rich.progress import (
             BarColumn,
@@ -169,7 +171,12 @@ class Progress:
         from rich.progress import Progress as RichProgress
         from rich.text import Text
 
-        self.total, self.enabled, self.log_every, self.echo = total, enabled and total > 0, log_every, echo
+        from sam3d import console
+
+        self.total, self.echo = total, echo
+        self.enabled = enabled and total > 0 and not console.is_quiet()
+        self.log_every = console.progress_every() if log_every is None else log_every
+        terminal = console.is_terminal()
         self.bar = RichProgress(
             TextColumn("episodes"),
             BarColumn(),
@@ -177,14 +184,25 @@ class Progress:
             TimeElapsedColumn(),
             TextColumn("eta"),
             TimeRemainingColumn(),
+            console=console.rich_console(),
         )
         self.task = self.bar.add_task("episodes", total=total)
         self.rates = Text("stages: waiting for the first episode", style="dim")
-        terminal = Console().is_terminal
         self.live = (
-            Live(Group(self.bar, self.rates), refresh_per_second=4) if self.enabled and terminal else None
+            Live(
+                Group(self.bar, self.rates),
+                console=console.rich_console(),
+                refresh_per_second=4,
+                # Library output goes to the command's log, not above the display.
+                redirect_stdout=False,
+                redirect_stderr=False,
+            )
+            if self.enabled and terminal
+            else None
         )
         self._started = self._logged = time.perf_counter()
+        self._last: RunTotals | None = None
+        self._printed = -1  # the episode count of the last plain line
 
     def __enter__(self) -> Progress:
         if self.live is not None:
@@ -194,18 +212,28 @@ class Progress:
     def __exit__(self, *exc) -> None:
         if self.live is not None:
             self.live.__exit__(*exc)
+        elif self.enabled and self._last is not None and self._printed != self._last.episodes:
+            self._line(self._last)  # the figures at the end (a stopped run's too)
 
     def update(self, totals: RunTotals) -> None:
-        rates = "camera-frames/s  " + "  ".join(f"{k} {v:.1f}" for k, v in totals.rates().items())
+        self._last = totals
         if self.live is not None:
-            self.rates.plain = rates
+            self.rates.plain = self._rates(totals)
             self.bar.update(self.task, completed=totals.episodes)
         elif self.enabled and (
             time.perf_counter() - self._logged >= self.log_every or totals.episodes == self.total
         ):
-            self._logged = now = time.perf_counter()
-            done = totals.episodes
-            eta = (now - self._started) / done * (self.total - done) if done else float("nan")
-            self.echo(
-                f"episodes {done}/{self.total}  elapsed {now - self._started:.0f} s  eta {eta:.0f} s  {rates}"
-            )
+            self._line(totals)
+
+    @staticmethod
+    def _rates(totals: RunTotals) -> str:
+        return "camera-frames/s  " + "  ".join(f"{k} {v:.1f}" for k, v in totals.rates().items())
+
+    def _line(self, totals: RunTotals) -> None:
+        self._logged = now = time.perf_counter()
+        done = self._printed = totals.episodes
+        eta = f"{(now - self._started) / done * (self.total - done):.0f} s" if done else "-"
+        self.echo(
+            f"episodes {done}/{self.total}  elapsed {now - self._started:.0f} s  eta {eta}  "
+            f"{self._rates(totals)}"
+        )

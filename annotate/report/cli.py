@@ -7,6 +7,7 @@ from typing import Annotated
 
 import typer
 
+from sam3d import console
 from sam3d.annotate.report import InspectConfig, run
 from sam3d.shell import config_from, user_errors
 
@@ -39,6 +40,9 @@ def inspect_cmd(
     """Draw box, mask, token grid and subtask label on frames of the store's episodes (PNG + MP4 per camera),
     and write an HTML report: subtask timelines, per-episode statistics, worst episodes first."""
     cfg = config_from(InspectConfig, dict(locals()), episodes=tuple(episodes) if episodes else None)
-    with user_errors():
-        result = run(cfg, echo=typer.echo)
-    typer.echo(f"report: {result['report']}")
+    log = (cfg.out or cfg.store / "inspect") / "inspect.log"  # the MP4 encoder's output, among others
+    with user_errors(), console.library_log(log):
+        result = run(cfg, echo=console.say)
+    console.result(
+        f"report: {result['report']} (frames, MP4s and stats.json beside it; library output {log})"
+    )

@@ -253,5 +253,8 @@ if __name__ == "__main__":
     p.add_argument("--episodes", type=int, default=4)
     p.add_argument("--frames", type=int, default=40)
     args = p.parse_args()
-    ds, _ = make_dataset(args.out, args.episodes, args.frames)
-    print(f"wrote {ds.meta.total_episodes} episodes, {ds.meta.total_frames} frames to {args.out}")
+    from sam3d import console
+
+    with console.library_log(None):  # the encoder's banner and lerobot's bars: not for the terminal
+        ds, _ = make_dataset(args.out, args.episodes, args.frames)
+    console.result(f"wrote {ds.meta.total_episodes} episodes, {ds.meta.total_frames} frames to {args.out}")

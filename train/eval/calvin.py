@@ -171,8 +171,8 @@ def run(cfg: CalvinEvalConfig) -> dict[str, Any]:
     if not (cfg.dataset / "validation").is_dir():
         raise FileNotFoundError(f"{cfg.dataset}: no validation/ folder; pass the task_ABC_D dataset folder")
     from calvin_env.envs.play_table_env import get_env
-    from rich.progress import Progress
 
+    from sam3d import console
     from sam3d.train.eval.policy import load_policy
 
     sequences, state_for, oracle, annotations = load_protocol()
@@ -202,10 +202,13 @@ def run(cfg: CalvinEvalConfig) -> dict[str, Any]:
                 except json.JSONDecodeError:
                     continue  # a line cut off by a kill: that chain reruns
                 done[rec["chain"]] = rec["completed"]
-    with Progress(disable=not cfg.progress) as bar, open(journal, "a") as log:
-        job = bar.add_task(
-            "CALVIN ABC->D", total=cfg.chains, completed=len([c for c in done if c < cfg.chains])
-        )
+    resumed = len([c for c in done if c < cfg.chains])
+    with (
+        console.progress(
+            "CALVIN ABC->D", total=cfg.chains, unit="chain", initial=resumed, enabled=cfg.progress
+        ) as bar,
+        open(journal, "a") as log,
+    ):
         for i, (initial_state, sequence) in enumerate(sequences[: cfg.chains]):
             if i in done:
                 continue
@@ -215,7 +218,8 @@ def run(cfg: CalvinEvalConfig) -> dict[str, Any]:
             done[i] = n
             log.write(json.dumps({"chain": i, "sequence": list(sequence), "completed": n}) + "\n")
             log.flush()
-            bar.advance(job)
+            bar.advance()
+            bar.update(status=f"average length {sum(done.values()) / len(done):.2f}")
     lengths = [done[i] for i in range(cfg.chains)]
     results = calvin_summary(lengths, N_COMPARE) | {
         "settings": {

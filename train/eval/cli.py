@@ -11,6 +11,7 @@ from typing import Annotated
 
 import typer
 
+from sam3d import console
 from sam3d.shell import Device, config_from, fail, user_errors
 from sam3d.train.eval.calvin import CalvinEvalConfig
 from sam3d.train.eval.libero import FULL_TRIALS, LiberoEvalConfig
@@ -102,7 +103,8 @@ def libero_cmd(
     if suite not in SUITE_CHOICES:
         raise fail(f"--suite {suite!r}: choose one of {', '.join(SUITE_CHOICES)}")
     suites = tuple(le.SUITES.values()) if suite == "all" else (le.SUITES[suite],)
-    with user_errors(*BAD_INPUT):
+    # The simulator's, robosuite's and lerobot's output goes to OUT/eval.log.
+    with user_errors(*BAD_INPUT), console.library_log(out / "eval.log"):
         le.prepare_libero()
         from sam3d.train.eval.libero import run
 
@@ -111,7 +113,9 @@ def libero_cmd(
         )
         results = run(cfg)
     rates = {k: f"{100 * v['success_rate']:.1f}%" for k, v in results["suites"].items()}
-    typer.echo(f"success {rates}; wrote {out / 'results.json'} and {out / 'table.md'}")
+    console.result(
+        f"success {rates}; wrote {out / 'results.json'} and {out / 'table.md'} (library output eval.log)"
+    )
 
 
 @eval_app.command("calvin")
@@ -149,12 +153,13 @@ def calvin_cmd(
     options = dict(locals())  # every parameter, named as the config field it sets
     from sam3d.train.eval import calvin
 
-    with user_errors(*BAD_INPUT):
+    with user_errors(*BAD_INPUT), console.library_log(out / "eval.log"):
         calvin.require_calvin()
         results = calvin.run(config_from(CalvinEvalConfig, options))
-    typer.echo(
+    console.result(
         f"average length {results['first_500']['average_length']:.2f} (first 500), "
-        f"{results['all']['average_length']:.2f} (all {results['all']['chains']}); wrote {out / 'table.md'}"
+        f"{results['all']['average_length']:.2f} (all {results['all']['chains']}); wrote {out / 'table.md'} "
+        "(library output eval.log)"
     )
 
 
@@ -228,8 +233,12 @@ def probe_cmd(
     if len({n for n, _ in named}) != len(named):
         raise fail(f"policy names must differ: {[n for n, _ in named]} (use NAME=PATH)")
     cfg = config_from(probe.ProbeConfig, options, ignore=("policy",), policies=tuple(named))
-    with user_errors(*BAD_INPUT, KeyError):
+    with user_errors(*BAD_INPUT, KeyError), console.library_log(out / "probe.log"):
         results = probe.run(cfg)
-    for r in results["policies"]:
-        typer.echo(f"{r['name']}: held-out probe loss {r['heldout_loss']:.4f} (train {r['train_loss']:.4f})")
-    typer.echo(f"wrote {out / 'probe.md'}, {out / 'probe.png'}")
+    lines = [
+        f"{r['name']}: held-out probe loss {r['heldout_loss']:.4f} (train {r['train_loss']:.4f})"
+        for r in results["policies"]
+    ]
+    console.result(
+        "\n".join([*lines, f"wrote {out / 'probe.md'}, {out / 'probe.png'} (library output probe.log)"])
+    )

@@ -153,22 +153,21 @@ def run(
                 )
     left = Counter((j.suite, j.task_id) for j in jobs)
 
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
+    from sam3d import console
 
-    progress = Progress(
-        TextColumn("[bold]{task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TextColumn(
-            "success {task.fields[rate]}  {task.fields[speed]} ep/min  ETA (all suites) {task.fields[eta]}"
-        ),
-        disable=not cfg.progress,
-    )
     began = time.monotonic()
     finished = 0
+    fields = {"rate": "-", "speed": "-", "eta": "-", "now": ""}
+
+    def show() -> None:
+        bar.update(
+            status=f"success {fields['rate']}, {fields['speed']} ep/min, ETA (all suites) {fields['eta']}"
+            + (f", now {fields['now']}" if fields["now"] else "")
+        )
 
     def on_start(job: Job) -> None:
-        progress.update(bar, description=f"{job.suite} task {job.task_id} trial {job.init_state}")
+        fields["now"] = f"{job.suite} task {job.task_id} trial {job.init_state}"
+        show()
 
     def on_done(res: EpisodeResult, span: tuple[float, float, float]) -> None:
         nonlocal finished
@@ -176,23 +175,20 @@ def run(
         finished += 1
         per_min = 60 * finished / max(time.monotonic() - began, 1e-9)
         done = [r for r in journal.done.values() if r.suite == res.suite]
-        progress.update(
-            bar,
-            advance=1,
-            rate=f"{100 * sum(r.success for r in done) / len(done):.1f}%",
-            speed=f"{per_min:.2f}",
-            eta=_hms(60 * (total - len(journal.done)) / per_min),
-        )
+        fields["rate"] = f"{100 * sum(r.success for r in done) / len(done):.1f}%"
+        fields["speed"] = f"{per_min:.2f}"
+        fields["eta"] = _hms(60 * (total - len(journal.done)) / per_min)
+        bar.advance()
+        show()
         left[(res.suite, res.task_id)] -= 1
         if not left[(res.suite, res.task_id)]:
             write_outputs()  # after every task, as its last trial lands
         if on_episode is not None:
             on_episode(res, span)
 
-    with progress:
-        bar = progress.add_task(
-            "LIBERO", total=total, completed=len(journal.done), rate="-", speed="-", eta="-"
-        )
+    with console.progress(
+        "LIBERO", total=total, unit="episode", initial=len(journal.done), enabled=cfg.progress
+    ) as bar:
         run_episodes(jobs, policy, cfg.workers, on_start=on_start, on_done=on_done)
     return write_outputs()
 

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from sam3d import console
 from sam3d.train.eval import libero_env as le
 from sam3d.train.eval.libero_setup import LiberoUnavailable
 
@@ -75,7 +76,6 @@ def write_rollout_dataset(
     i) and write them as a LeRobot v3 dataset at `root` (must not exist). Returns the reopened dataset."""
     le.prepare_libero()
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
-    from rich.progress import Progress
 
     root = Path(root)
     if root.exists():
@@ -93,8 +93,8 @@ def write_rollout_dataset(
         use_videos=True,
         video_backend="pyav",
     )
-    with Progress(disable=not progress) as bar:
-        job = bar.add_task(f"rolling out {suite}", total=len(task_ids) * episodes_per_task * steps)
+    total = len(task_ids) * episodes_per_task * steps
+    with console.progress(f"rolling out {suite}", total=total, unit="frame", enabled=progress) as bar:
         for tid in task_ids:
             task = tasks[tid]
             env = le.make_task_env(suite, tid, episode_length=steps)
@@ -114,7 +114,7 @@ def write_rollout_dataset(
                             }
                         )
                         obs, _, _, _, _ = env.step(action)
-                        bar.advance(job)
+                        bar.advance()
                     ds.save_episode()
             finally:
                 env.close()
@@ -139,7 +139,7 @@ def main(argv: list[str] | None = None) -> None:
         ds = write_rollout_dataset(a.out, a.suite, tuple(a.tasks), a.episodes, a.steps, a.seed)
     except (LiberoUnavailable, FileExistsError, ValueError) as e:
         raise SystemExit(f"error: {e}") from e
-    print(
+    console.result(
         f"wrote {ds.meta.total_episodes} episodes, {ds.meta.total_frames} frames, {len(ds.meta.tasks)} tasks to {a.out}"
     )
 
