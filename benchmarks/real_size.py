@@ -259,8 +259,8 @@ def train_setup(work: Path, args, **policy_overrides):
     """The pi0_libero preset's policy config on a D_T = 1024 store of the dataset, and its processors."""
     from fixtures.store import write_sample_store  # the fixture writer: a store with object tokens
     from sam3d.train import presets
-    from sam3d.train.loop import build_policy_config
     from sam3d.train.policy.processor_pi0_align import make_pi0_align_pre_post_processors
+    from sam3d.train.run_setup import build_policy_config
     from sam3d.train.store_checks import check_store, open_dataset_meta, open_store
 
     dataset, eps = prepare_inputs(work, args.episodes, args.frames)

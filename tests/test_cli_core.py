@@ -34,7 +34,7 @@ USER_ERRORS = [
     ("sam3d.train.checkpoint", "RunDirError", 2, ValueError),
     ("sam3d.train.policy.modeling_pi0_align", "WeightsMismatchError", 2, ValueError),
     ("sam3d.train.export", "ExportError", 2, ValueError),
-    ("sam3d.train.loop", "SetupError", 2, ValueError),
+    ("sam3d.train.run_setup", "SetupError", 2, ValueError),
     ("sam3d.train.eval.policy", "CheckpointError", 2, ValueError),
     ("sam3d.train.probe", "ProbeError", 2, ValueError),
     ("sam3d.train.eval.libero_setup", "LiberoUnavailable", 4, RuntimeError),

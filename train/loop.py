@@ -1,6 +1,7 @@
 """`run(config)`: train `pi0_align` on a LeRobot dataset joined with a feature store. Read top to bottom:
-setup (run folder, store and dataset checked against the policy, model, data, optimiser), the loop (one
-optimiser step of `grad_accum` micro-batches; once in a while log and save), the end (loss curve).
+setup (run folder, store and dataset checked against the policy, model, data, optimiser: `setup`, with the
+details in `run_setup`), the loop (`train_step`: one optimiser step of `grad_accum` micro-batches; once in a
+while `log_step` and `save`), the end (loss curve).
 
 Before step 1, and before anything is written, the store is verified against its journal (sha256 of every
 file, or the quick mode's headers only), its completeness against the dataset (or, allow_incomplete, the
@@ -15,156 +16,124 @@ weights, optimiser, scheduler, EMA, RNG and data position, so it continues exact
 from __future__ import annotations
 
 import math
-import os
 import time
+from collections.abc import Callable, Iterator
 from contextlib import nullcontext
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import torch
 
-from sam3d.errors import UserError
+from sam3d import console
 from sam3d.train import checkpoint as ckpt_io
-from sam3d.train.join import PackReadError, TargetJoin
+from sam3d.train.join import PackReadError
 from sam3d.train.metrics import Metrics, plot_loss_curve
-from sam3d.train.policy.configuration_pi0_align import PI0AlignConfig
-from sam3d.train.policy.modeling_pi0_align import (
-    BASE_INIT_MAY_MISS,
-    PI0AlignPolicy,
-    load_weights,
-    resolve_weights_file,
+from sam3d.train.presets import TrainConfig
+from sam3d.train.run_setup import (
+    check_inputs,
+    make_accelerator,
+    make_data,
+    make_policy,
+    per_process_batch,
+    resolved_config,
+    start_run_folder,
 )
-from sam3d.train.presets import TINY_TOKENIZER, TrainConfig
-from sam3d.train.sampling import EpochSampler, SeededItems, color_jitter
-from sam3d.train.store_checks import (
-    check_store,
-    dataset_meta_of,
-    dataset_root,
-    open_checked_store,
-    policy_cameras,
-    read_store_manifest,
-    training_episodes,
-    verify_for_training,
-)
-from sam3d.train.tiny import make_tiny_tokenizer
+from sam3d.train.sampling import EpochSampler
 
 
 def run(cfg: TrainConfig) -> Path:
     """Train as `cfg` says; returns the run folder."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-    from lerobot.utils.random_utils import set_seed
-    from tqdm import tqdm
+    # ---- setup: inputs checked before anything is written, then the model, the data, the optimiser
+    t = setup(cfg)
+    step, consumed = t.start_step, t.start_micro_batches
+    t.model.train()
+    # Rank 0 shows the bar; the other processes keep a silent one.
+    shown = (
+        console.progress("train", cfg.steps, "step")
+        if t.main
+        else nullcontext(console.Bar("train", cfg.steps, "step"))
+    )
+    with shown as bar:
+        bar.update(completed=step)
 
-    from sam3d.train.policy.processor_pi0_align import make_pi0_align_pre_post_processors
+        # ---- the loop
+        while step < cfg.steps:
+            t0 = time.perf_counter()
+            losses, grad_norm, lr = train_step(t)
+            step, consumed = step + 1, consumed + cfg.grad_accum
+            dt = time.perf_counter() - t0
+            last_step = step == cfg.steps
 
-    # ---- setup: the run folder, then store + dataset checked against the policy before anything heavy,
-    # cheapest check first; the hashing last of them.
-    run_dir = Path(cfg.out)
-    resume_from = resolve_run_dir(run_dir, cfg)
-    manifest = read_store_manifest(Path(cfg.cache))
-    ds_meta = dataset_meta_of(cfg.cache, manifest)
-    if resume_from is not None:
-        policy_cfg = PI0AlignConfig.from_pretrained(resume_from / ckpt_io.PRETRAINED)
-    else:
-        policy_cfg = build_policy_config(cfg, manifest, ds_meta, run_dir)
-    check_store(manifest, policy_cfg, ds_meta)
-    episodes, left_out = training_episodes(cfg.cache, ds_meta, cfg.allow_incomplete)
-    if resume_from is not None:
-        import json
+            # ---- once in a while: log, save
+            if step % cfg.log_every == 0 or last_step:
+                values = log_step(t, step, losses, grad_norm, lr, dt)
+                bar.update(status=f"flow {values['flow_loss']:.4f}, align {values['align_loss']:.4f}")
+            bar.advance()
+            if (cfg.save_every and step % cfg.save_every == 0) or last_step:
+                save(t, step, consumed)
 
-        then = json.loads((run_dir / ckpt_io.TRAIN_CONFIG).read_text()).get("store", {}).get("episodes")
-        if then is not None and then != episodes:
-            raise ckpt_io.RunDirError(
-                f"{run_dir}: the run trained on episodes {then}, the store now has {episodes} finished; the "
-                "data order would change mid-run, so start a new run (another --out) on the grown store"
-            )
-    # Every process checks the store; one hashes it (the others would only read the same bytes again).
-    rank0 = os.environ.get("RANK", "0") == "0"
-    verified = verify_for_training(cfg.cache, cfg.verify if rank0 else "quick", progress=rank0)
-    store = open_checked_store(cfg.cache)
-    check_store(manifest, policy_cfg, ds_meta, store)
-    if cfg.ema_decay is not None and cfg.fsdp:
-        raise SetupError("EMA is kept on full (unsharded) weights; use it without --fsdp")
+    # ---- the end
+    t.metrics.close()
+    if t.main:
+        plot_loss_curve(t.run_dir)
+    t.accelerator.end_training()
+    return t.run_dir
+
+
+@dataclass
+class Training:
+    """What `setup` made, for the loop: the prepared model and optimiser, the batches, where to log and save."""
+
+    cfg: TrainConfig
+    run_dir: Path
+    accelerator: Any
+    model: torch.nn.Module  # prepared by accelerate (DDP/FSDP-wrapped where distributed)
+    optimizer: Any
+    scheduler: Any
+    ema: Ema | None
+    preprocessor: Any
+    postprocessor: Any
+    batches: Iterator[dict]
+    autocast: Any
+    per_epoch: int  # micro-batches per epoch, per process
+    per_process: int  # the per-process batch size
+    metrics: Metrics
+    log0: Callable[[str], None]
+    start_step: int
+    start_micro_batches: int
+
+    @property
+    def main(self) -> bool:
+        return self.accelerator.is_main_process
+
+
+def setup(cfg: TrainConfig) -> Training:
+    """Everything before step 1, in order: the inputs checked (cheapest check first, the hashing last of
+    them), only then the run folder written, then the model, the data and the optimiser; a resumed run's
+    state restored last."""
+    inputs = check_inputs(cfg)
     accelerator = make_accelerator(cfg)
-    if cfg.fsdp and accelerator.distributed_type.name != "FSDP":
-        # accelerate quietly falls back to DDP (or one process) where FSDP can't run; say so instead.
-        raise SetupError(
-            f"--fsdp needs CUDA processes under torchrun/accelerate launch; this is "
-            f"{accelerator.distributed_type.name} on {accelerator.device}"
-        )
-    world = accelerator.num_processes
-    if cfg.batch_size % world:
-        raise SetupError(
-            f"--batch-size {cfg.batch_size} is the global batch (openpi's): {world} processes cannot share it "
-            f"evenly; use a multiple of {world}"
-        )
-    per_process = cfg.batch_size // world
+    per_process = per_process_batch(cfg, accelerator.num_processes)
     # Only now, with the inputs known good, does anything get written.
-    if accelerator.is_main_process:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        if resume_from is None and cfg.policy.tokenizer_name == TINY_TOKENIZER:
-            tokenizer = make_tiny_tokenizer(list(ds_meta.tasks.index), cfg.policy.tiny.vocab_size)
-            tokenizer.save_pretrained(policy_cfg.tokenizer_name)
-    accelerator.wait_for_everyone()
+    start_run_folder(cfg, inputs, accelerator)
     main = accelerator.is_main_process
-    log0 = tqdm.write if main else (lambda *_: None)  # rank-0 logging, one place
+    log0 = console.say if main else (lambda *_: None)  # rank-0 logging, one place
+    verified = inputs.verified
     log0(
-        f"store {store.root}: {verified.mode} verification of {verified.episodes} episode(s) passed"
+        f"store {inputs.store.root}: {verified.mode} verification of {verified.episodes} episode(s) passed"
         + (
             f" ({verified.bytes_hashed / 1e9:.3f} GB hashed at {verified.gb_per_s:.2f} GB/s)"
             if verified.bytes_hashed
             else ""
         )
     )
-    if left_out:
-        log0(f"--allow-incomplete: training on episodes {episodes}; left out (no targets): {left_out}")
-    policy_cfg.device = accelerator.device.type
-    # What can fail for want of a file (the tokenizer, the base weights) fails before the model is built.
-    try:
-        preprocessor, postprocessor = make_pi0_align_pre_post_processors(policy_cfg, ds_meta.stats)
-    except OSError as e:
-        raise SetupError(
-            f"tokenizer {policy_cfg.tokenizer_name!r} cannot be loaded ({e}); download it first "
-            "(the PaliGemma tokenizer is gated on the hub) or use a local folder"
-        ) from e
-    if resume_from is None and cfg.init is not None:
-        resolve_weights_file(cfg.init)
-    set_seed(cfg.seed)  # the same initialisation on every process
-    policy = PI0AlignPolicy(policy_cfg)
-    if resume_from is not None:
-        load_weights(policy, resume_from / ckpt_io.PRETRAINED)
-    elif cfg.init is not None:
-        # Every base weight pi0 uses must load; only the new projector (and pi0's unused LM heads) may be
-        # missing from a pi0 checkpoint.
-        load_weights(policy, cfg.init, allow_missing=BASE_INIT_MAY_MISS, fix_keys=True)
-    set_seed(cfg.seed + accelerator.process_index)  # but each process its own noise and flow times
-
-    fps = ds_meta.fps
-    dataset = LeRobotDataset(
-        ds_meta.repo_id,
-        root=dataset_root(store.root, store.manifest),
-        video_backend="pyav",
-        delta_timestamps={"action": [i / fps for i in policy_cfg.action_delta_indices]},
-        image_transforms=color_jitter() if cfg.color_jitter else None,
-        # Episodes without targets are not sampled at all (never trained on the action loss alone).
-        episodes=episodes if left_out else None,
-    )
-    sampler = EpochSampler(len(dataset), cfg.seed, accelerator.process_index, accelerator.num_processes)
-    loader = torch.utils.data.DataLoader(
-        SeededItems(dataset, cfg.seed),
-        batch_size=per_process,
-        sampler=sampler,
-        drop_last=True,
-        collate_fn=TargetJoin(store, ds_meta.has_language_columns),
-        num_workers=cfg.num_workers,
-        persistent_workers=cfg.num_workers > 0,
-        pin_memory=accelerator.device.type == "cuda",
-        # Its own generator: creating an iterator must not draw from the global RNG (the noise's).
-        generator=torch.Generator().manual_seed(cfg.seed),
-    )
-    per_epoch = len(sampler.order(0)) // per_process
-    if per_epoch == 0:
-        raise SetupError(f"{len(sampler.order(0))} frames per process, less than one batch of {per_process}")
-
+    if inputs.left_out:
+        log0(
+            f"--allow-incomplete: training on episodes {inputs.episodes}; left out (no targets): {inputs.left_out}"
+        )
+    policy, preprocessor, postprocessor = make_policy(cfg, inputs, accelerator)
+    dataset, sampler, loader, per_epoch = make_data(cfg, inputs, accelerator, per_process)
     optimizer = torch.optim.AdamW(
         policy.parameters(), lr=cfg.lr, betas=cfg.betas, eps=cfg.eps, weight_decay=cfg.weight_decay
     )
@@ -173,105 +142,115 @@ def run(cfg: TrainConfig) -> Path:
     ema = Ema(policy, cfg.ema_decay) if cfg.ema_decay is not None else None
 
     state = {"step": 0, "micro_batches": 0}
-    if resume_from is not None:  # last: restoring the RNG must be the final thing before the loop
+    if inputs.resume_from is not None:  # last: restoring the RNG must be the final thing before the loop
         rank, world = accelerator.process_index, accelerator.num_processes
-        state = ckpt_io.load_training_state(resume_from, optimizer, scheduler, model, cfg.fsdp, rank, world)
+        state = ckpt_io.load_training_state(
+            inputs.resume_from, optimizer, scheduler, model, cfg.fsdp, rank, world
+        )
         if ema is not None:
-            ema.load(ckpt_io.load_ema(resume_from))
-        log0(f"resumed from {resume_from} at step {state['step']}")
+            ema.load(ckpt_io.load_ema(inputs.resume_from))
+        log0(f"resumed from {inputs.resume_from} at step {state['step']}")
     step, consumed = state["step"], state["micro_batches"]
     if main:
-        resolved = resolved_config(cfg, accelerator, store, ds_meta, verified, episodes, left_out)
-        resolved["store"]["frames_sampled"] = len(dataset)
-        ckpt_io.write_json(run_dir / ckpt_io.TRAIN_CONFIG, resolved)
-    metrics = Metrics(run_dir, step, enabled=main)
-    batches = iterate(loader, sampler, consumed, per_epoch, per_process)
-    progress = tqdm(total=cfg.steps, initial=step, disable=not main, desc="train", dynamic_ncols=True)
-    # bf16 compute over fp32 master weights. Our own autocast rather than Accelerator(mixed_precision=...):
-    # accelerate's process-wide state refuses a second run with another precision in the same process.
-    autocast = torch.autocast(accelerator.device.type, dtype=torch.bfloat16, enabled=cfg.bf16)
-    model.train()
-
-    # ---- the loop
-    while step < cfg.steps:
-        t0 = time.perf_counter()
-        sums = {"flow_loss": 0.0, "align_loss": 0.0, "loss": 0.0}
-        for micro in range(cfg.grad_accum):
-            batch = preprocessor(next_batch(batches))
-            last_micro = micro == cfg.grad_accum - 1
-            # Gradients are all-reduced once per optimiser step, on the last micro-batch.
-            with nullcontext() if last_micro else accelerator.no_sync(model):
-                with autocast:
-                    loss, info = model(batch)
-                accelerator.backward(loss / cfg.grad_accum)
-            for k in sums:
-                sums[k] += info[k] / cfg.grad_accum
-        grad_norm = accelerator.clip_grad_norm_(model.parameters(), cfg.clip_norm)
-        lr = scheduler.get_last_lr()[0]
-        optimizer.step()
-        scheduler.step()
-        optimizer.zero_grad(set_to_none=True)
-        if ema is not None:
-            ema.update()
-        step, consumed = step + 1, consumed + cfg.grad_accum
-        dt = time.perf_counter() - t0
-
-        # ---- once in a while: log, save
-        if step % cfg.log_every == 0 or step == cfg.steps:
-            samples = cfg.batch_size * cfg.grad_accum
-            # Each process saw its own shard of the batch: log the mean over processes (a collective).
-            local = torch.tensor(list(sums.values()), dtype=torch.float64, device=accelerator.device)
-            means = accelerator.reduce(local, "mean")
-            values = dict(zip(sums, means.tolist(), strict=True))
-            values |= {"grad_norm": float(grad_norm), "lr": lr, "samples_per_s": samples / dt}
-            metrics.log(step, values)
-            progress.set_postfix(flow=f"{values['flow_loss']:.4f}", align=f"{values['align_loss']:.4f}")
-        progress.update(1)
-        if (cfg.save_every and step % cfg.save_every == 0) or step == cfg.steps:
-            model_state, optim_state = ckpt_io.gather_state(model, optimizer, cfg.fsdp)
-            if main:
-                ckpt_io.begin_checkpoint(run_dir, step)
-            accelerator.wait_for_everyone()
-            ckpt_io.save_rank_rng(ckpt_io.tmp_dir(run_dir, step), accelerator.process_index)
-            accelerator.wait_for_everyone()
-            if main:
-                epoch, offset = divmod(consumed, per_epoch)
-                path = ckpt_io.save_checkpoint(
-                    run_dir,
-                    step,
-                    policy=accelerator.unwrap_model(model),
-                    optimizer=optimizer,
-                    scheduler=scheduler,
-                    preprocessor=preprocessor,
-                    postprocessor=postprocessor,
-                    data_state={
-                        "step": step,
-                        "micro_batches": consumed,
-                        "epoch": epoch,
-                        "batch_in_epoch": offset,
-                        "world_size": accelerator.num_processes,
-                        "batch_size_per_process": per_process,
-                    },
-                    train_config=cfg.to_dict(),
-                    ema=ema.state if ema else None,
-                    model_state=model_state,
-                    optim_state=optim_state,
-                    num_processes=accelerator.num_processes,
-                )
-                log0(f"step {step}: checkpoint {path}")
-            accelerator.wait_for_everyone()
-
-    # ---- the end
-    progress.close()
-    metrics.close()
-    if main:
-        plot_loss_curve(run_dir)
-    accelerator.end_training()
-    return run_dir
+        resolved = resolved_config(cfg, accelerator, inputs, frames_sampled=len(dataset))
+        ckpt_io.write_json(inputs.run_dir / ckpt_io.TRAIN_CONFIG, resolved)
+    return Training(
+        cfg=cfg,
+        run_dir=inputs.run_dir,
+        accelerator=accelerator,
+        model=model,
+        optimizer=optimizer,
+        scheduler=scheduler,
+        ema=ema,
+        preprocessor=preprocessor,
+        postprocessor=postprocessor,
+        batches=iterate(loader, sampler, consumed, per_epoch, per_process),
+        # bf16 compute over fp32 master weights. Our own autocast rather than Accelerator(mixed_precision=...):
+        # accelerate's process-wide state refuses a second run with another precision in the same process.
+        autocast=torch.autocast(accelerator.device.type, dtype=torch.bfloat16, enabled=cfg.bf16),
+        per_epoch=per_epoch,
+        per_process=per_process,
+        metrics=Metrics(inputs.run_dir, step, enabled=main),
+        log0=log0,
+        start_step=step,
+        start_micro_batches=consumed,
+    )
 
 
-class SetupError(UserError, ValueError):
-    """The requested training setup cannot run here (the message says why)."""
+def train_step(t: Training) -> tuple[dict[str, float], torch.Tensor, float]:
+    """One optimiser step of `grad_accum` micro-batches; -> (this process's losses, the gradient norm before
+    clipping, the step's learning rate). The loss is the policy's: L = L_action + alpha * L_align."""
+    cfg, accelerator, model = t.cfg, t.accelerator, t.model
+    losses = {"flow_loss": 0.0, "align_loss": 0.0, "loss": 0.0}
+    for micro in range(cfg.grad_accum):
+        batch = t.preprocessor(next_batch(t.batches))
+        last_micro = micro == cfg.grad_accum - 1
+        # Gradients are all-reduced once per optimiser step, on the last micro-batch.
+        with nullcontext() if last_micro else accelerator.no_sync(model):
+            with t.autocast:
+                loss, info = model(batch)
+            accelerator.backward(loss / cfg.grad_accum)
+        for k in losses:
+            losses[k] += info[k] / cfg.grad_accum
+    grad_norm = accelerator.clip_grad_norm_(model.parameters(), cfg.clip_norm)
+    lr = t.scheduler.get_last_lr()[0]
+    t.optimizer.step()
+    t.scheduler.step()
+    t.optimizer.zero_grad(set_to_none=True)
+    if t.ema is not None:
+        t.ema.update()
+    return losses, grad_norm, lr
+
+
+def log_step(t: Training, step: int, losses: dict[str, float], grad_norm, lr: float, dt: float) -> dict:
+    """The step's losses (the mean over processes), gradient norm, learning rate and throughput, into the
+    run's metrics (rank 0 writes them); -> the values logged. A collective: every process calls it."""
+    samples = t.cfg.batch_size * t.cfg.grad_accum
+    # Each process saw its own shard of the batch: log the mean over processes (a collective).
+    local = torch.tensor(list(losses.values()), dtype=torch.float64, device=t.accelerator.device)
+    means = t.accelerator.reduce(local, "mean")
+    values = dict(zip(losses, means.tolist(), strict=True))
+    values |= {"grad_norm": float(grad_norm), "lr": lr, "samples_per_s": samples / dt}
+    t.metrics.log(step, values)
+    return values
+
+
+def save(t: Training, step: int, consumed: int) -> None:
+    """A checkpoint at `step`: weights, optimiser, scheduler, EMA, every process's RNG and the data position
+    (`consumed` micro-batches). A collective: every process calls it; the main process writes it."""
+    accelerator = t.accelerator
+    model_state, optim_state = ckpt_io.gather_state(t.model, t.optimizer, t.cfg.fsdp)
+    if t.main:
+        ckpt_io.begin_checkpoint(t.run_dir, step)
+    accelerator.wait_for_everyone()
+    ckpt_io.save_rank_rng(ckpt_io.tmp_dir(t.run_dir, step), accelerator.process_index)
+    accelerator.wait_for_everyone()
+    if t.main:
+        epoch, offset = divmod(consumed, t.per_epoch)
+        path = ckpt_io.save_checkpoint(
+            t.run_dir,
+            step,
+            policy=accelerator.unwrap_model(t.model),
+            optimizer=t.optimizer,
+            scheduler=t.scheduler,
+            preprocessor=t.preprocessor,
+            postprocessor=t.postprocessor,
+            data_state={
+                "step": step,
+                "micro_batches": consumed,
+                "epoch": epoch,
+                "batch_in_epoch": offset,
+                "world_size": accelerator.num_processes,
+                "batch_size_per_process": t.per_process,
+            },
+            train_config=t.cfg.to_dict(),
+            ema=t.ema.state if t.ema else None,
+            model_state=model_state,
+            optim_state=optim_state,
+            num_processes=accelerator.num_processes,
+        )
+        t.log0(f"step {step}: checkpoint {path}")
+    accelerator.wait_for_everyone()
 
 
 def next_batch(batches):
@@ -282,110 +261,6 @@ def next_batch(batches):
     except PackReadError as e:
         text = str(e)
         raise PackReadError(text.rsplit("PackReadError: ", 1)[-1].strip()) from None
-
-
-def resolve_run_dir(run_dir: Path, cfg: TrainConfig) -> Path | None:
-    """The checkpoint to resume from (None for a fresh run); refuses to mix two runs in one folder."""
-    last = ckpt_io.last_checkpoint(run_dir)
-    if not cfg.resume:
-        if last is not None or (run_dir / ckpt_io.CHECKPOINTS).exists():
-            raise ckpt_io.RunDirError(
-                f"{run_dir} already holds a training run; pass --resume to continue it "
-                "or choose another --out"
-            )
-        return None
-    if last is None:
-        raise ckpt_io.RunDirError(
-            f"{run_dir}: no checkpoint to resume ({run_dir / ckpt_io.CHECKPOINTS / 'last'})"
-        )
-    import json
-
-    saved = json.loads((last / ckpt_io.TRAIN_CONFIG).read_text())
-    now = cfg.to_dict()
-    defaults = TrainConfig().to_dict()  # a run saved before a field existed had its default
-    # Only the length of the run may change on resume (and the flag itself, and how the store is checked).
-    diff = [
-        k
-        for k in now
-        if k not in ("steps", "resume", "verify")
-        and json.dumps(saved.get(k, defaults[k]), default=str) != json.dumps(now[k], default=str)
-    ]
-    if diff:
-        raise ckpt_io.RunDirError(
-            f"{last}: the run was started with other settings ({', '.join(diff)} differ); "
-            "resume with the same preset and options"
-        )
-    return last
-
-
-def build_policy_config(cfg: TrainConfig, manifest, ds_meta, run_dir: Path) -> PI0AlignConfig:
-    """A fresh `pi0_align` config: cameras in the store's order, state and action from the dataset."""
-    from lerobot.utils.constants import ACTION, OBS_STATE
-    from lerobot.utils.feature_utils import dataset_to_policy_features
-
-    feats = dataset_to_policy_features(ds_meta.features)
-    inputs = {k: feats[k] for k in policy_cameras(manifest, ds_meta) if k in feats}
-    inputs[OBS_STATE] = feats[OBS_STATE]
-    p = cfg.policy
-    # The tiny preset's local tokenizer is written into the run folder once the store has been checked.
-    tokenizer = (
-        str((run_dir / "tokenizer").resolve()) if p.tokenizer_name == TINY_TOKENIZER else p.tokenizer_name
-    )
-    return PI0AlignConfig(
-        input_features=inputs,
-        output_features={ACTION: feats[ACTION]},
-        device="cpu",
-        chunk_size=p.chunk_size,
-        n_action_steps=p.n_action_steps,
-        max_state_dim=p.max_state_dim,
-        max_action_dim=p.max_action_dim,
-        image_resolution=(p.image_resolution, p.image_resolution),
-        tokenizer_max_length=p.tokenizer_max_length,
-        empty_cameras=p.empty_cameras,
-        gradient_checkpointing=cfg.gradient_checkpointing,
-        optimizer_lr=cfg.lr,
-        optimizer_betas=cfg.betas,
-        optimizer_eps=cfg.eps,
-        optimizer_weight_decay=cfg.weight_decay,
-        optimizer_grad_clip_norm=cfg.clip_norm,
-        scheduler_warmup_steps=cfg.warmup_steps,
-        scheduler_decay_steps=cfg.decay_steps,
-        scheduler_decay_lr=cfg.lr_end,
-        align_layer=p.align_layer,
-        align_alpha=p.align_alpha,
-        align_reduction=p.align_reduction,
-        teacher_dim=p.teacher_dim,
-        projector_hidden_dim=p.projector_hidden_dim,
-        align_cameras=list(manifest.cameras),
-        tokenizer_name=tokenizer,
-        tiny=p.tiny,
-    )
-
-
-def make_accelerator(cfg: TrainConfig):
-    from accelerate import Accelerator
-    from accelerate.utils import DistributedDataParallelKwargs
-
-    fsdp = None
-    if cfg.fsdp:
-        from accelerate import FullyShardedDataParallelPlugin
-
-        # lerobot's joint pass calls the Gemma layers' sub-modules, never a decoder layer's forward, so the
-        # shard units are modules whose forward does run: SigLIP layers and the Gemma MLPs (most weights).
-        fsdp = FullyShardedDataParallelPlugin(
-            fsdp_version=2,
-            auto_wrap_policy="transformer_based_wrap",
-            reshard_after_forward=True,
-            transformer_cls_names_to_wrap=["SiglipEncoderLayer", "GemmaMLP"],
-            state_dict_type="FULL_STATE_DICT",
-        )
-    return Accelerator(
-        fsdp_plugin=fsdp,
-        step_scheduler_with_optimizer=False,
-        # Unused by both losses: pi0's untied LM heads; DDP must not wait for their gradients.
-        kwargs_handlers=[DistributedDataParallelKwargs(find_unused_parameters=True)],
-        cpu=not torch.cuda.is_available(),
-    )
 
 
 def openpi_schedule(cfg: TrainConfig):
@@ -432,29 +307,3 @@ class Ema:
             raise ckpt_io.RunDirError("the checkpoint has no EMA weights matching this policy")
         for k, v in state.items():
             self.state[k].copy_(v)
-
-
-def resolved_config(
-    cfg: TrainConfig, accelerator, store, ds_meta, verified, episodes: list[int], left_out: list[int]
-) -> dict:
-    m = store.manifest
-    return {
-        **cfg.to_dict(),
-        "world_size": accelerator.num_processes,
-        "batch_size_per_process": cfg.batch_size // accelerator.num_processes,
-        "effective_batch_size": cfg.batch_size * cfg.grad_accum,
-        "device": str(accelerator.device),
-        "mixed_precision": "bf16 autocast" if cfg.bf16 else "fp32",
-        "store": {
-            "root": str(Path(store.root).resolve()),
-            "format_version": m.format_version,
-            "cameras": list(m.cameras),
-            "teacher": m.teacher.name,
-            "teacher_dim": m.teacher.dim,
-            "frames_with_targets": len(store),
-            "dataset_frames": ds_meta.total_frames,
-            "verify": verified.to_dict(),
-            "episodes": episodes,  # the dataset episodes trained on
-            "episodes_left_out": left_out,  # without targets, not sampled (--allow-incomplete)
-        },
-    }

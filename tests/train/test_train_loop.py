@@ -10,8 +10,9 @@ import pytest
 import torch
 
 from sam3d.train.checkpoint import RunDirError
-from sam3d.train.loop import SetupError, openpi_schedule
+from sam3d.train.loop import openpi_schedule
 from sam3d.train.metrics import read_metrics
+from sam3d.train.run_setup import SetupError
 
 
 def test_align_loss_falls_and_every_output_is_written(aligned_run):

@@ -291,8 +291,8 @@ def test_pi0_libero_preset_builds_the_real_size_policy(sample_store, tmp_path):
     """The real recipe's policy, built on the meta device (no memory): Gemma-2B with the hook on layer 12's
     output, the 2048 -> 2048 -> 1024 projector, the empty third camera slot; the 64-d sample store is refused."""
     from sam3d.schemas.store import StoreReader
-    from sam3d.train.loop import build_policy_config
     from sam3d.train.presets import preset
+    from sam3d.train.run_setup import build_policy_config
     from sam3d.train.store_checks import StoreMismatchError, check_store, open_dataset_meta
 
     store = StoreReader(sample_store)
