@@ -9,12 +9,39 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from sam3d.annotate.pipeline.config import AnnotateConfig, ConfigError
 from sam3d.annotate.pipeline.step import Step
 from sam3d.schemas.manifest import StudentGrid, TokenMaskRule
 
 TINY_TEACHER_DIR = "teacher-tiny-random"
+
+# The fields of each stage's config that `AnnotateConfig` sets: {the stage config's name: AnnotateConfig's}.
+SUBTASKS_FIELDS = {
+    "backend": "llm",
+    "url": "llm_url",
+    "model": "llm_model",
+    "model_path": "llm_model_path",
+    "fallback": "llm_fallback",
+    "vision": "llm_vision",
+    "max_subtasks": "max_subtasks",
+    "override_instruction": "instruction",
+    "task_map": "task_map",
+}
+GROUNDING_FIELDS = {name: name for name in ("box_threshold", "text_threshold", "redetect_every")}
+TARGET_FIELDS = {
+    "input_mode": "teacher_mode",
+    "inputs": "teacher_inputs",
+    "projection": "teacher_projection",
+    "preset": "teacher_preset",
+    "batch_size": "batch_size",
+}
+
+
+def stage_fields(cfg: AnnotateConfig, names: dict[str, str]) -> dict[str, Any]:
+    """`cfg`'s values under a stage config's field names (`SUBTASKS_FIELDS`, `GROUNDING_FIELDS`, ...)."""
+    return {field: getattr(cfg, ours) for field, ours in names.items()}
 
 
 @dataclass(frozen=True)
@@ -74,16 +101,8 @@ def build_subtask_step(cfg: AnnotateConfig):
     from sam3d.annotate.subtasks.temporal import AssignmentConfig
 
     scfg = SubtasksConfig(
-        backend=cfg.llm,
-        url=cfg.llm_url,
-        model=cfg.llm_model,
-        model_path=cfg.llm_model_path,
-        fallback=cfg.llm_fallback,
-        vision=cfg.llm_vision,
-        max_subtasks=cfg.max_subtasks,
+        **stage_fields(cfg, SUBTASKS_FIELDS),
         cache_dir=cfg.step_cache_dir / "llm" if cfg.llm != "rules" else None,
-        override_instruction=cfg.instruction,
-        task_map=cfg.task_map,
     )
     try:
         decomposer = build_decomposer(scfg)
@@ -126,24 +145,12 @@ def build_steps(
     device = resolve_device(cfg.device)
     detector = load_detector(paths.detector, device=device, dtype=cfg.dtype, batch_size=cfg.batch_size)
     segmenter = load_segmenter(paths.segmenter, device=device, dtype=cfg.dtype, batch_size=cfg.batch_size)
-    gcfg = GroundingConfig(
-        box_threshold=cfg.box_threshold,
-        text_threshold=cfg.text_threshold,
-        redetect_every=cfg.redetect_every,
-        token_mask=token_rule(cfg),
-        grid=grid,
-    )
+    gcfg = GroundingConfig(**stage_fields(cfg, GROUNDING_FIELDS), token_mask=token_rule(cfg), grid=grid)
     grounding = GroundingStep(detector=detector, segmenter=segmenter, settings=gcfg)
 
     teacher_dtype = (
         None if cfg.dtype == "auto" else {"bf16": "bfloat16", "fp32": "float32"}.get(cfg.dtype, cfg.dtype)
     )
     teacher = load_teacher(paths.teacher, device=device, dtype=teacher_dtype)
-    tcfg = TargetConfig(
-        input_mode=cfg.teacher_mode,
-        inputs=cfg.teacher_inputs,
-        projection=cfg.teacher_projection,
-        preset=cfg.teacher_preset,
-        batch_size=cfg.batch_size,
-    )
+    tcfg = TargetConfig(**stage_fields(cfg, TARGET_FIELDS))
     return [subtasks, grounding, TeacherStep(teacher, tcfg, grid)]

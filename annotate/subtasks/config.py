@@ -115,18 +115,11 @@ def _build_inner(config: SubtasksConfig):
     except ValueError as e:
         raise UsageError(str(e)) from None
     cache = SubtaskCache(config.cache_dir) if config.cache_dir is not None else None
-    if vision:
-        if config.backend == "local":
-            backend = LocalVisionBackend(path=config.model_path, max_new_tokens=config.max_new_tokens)
-        return VLMDecomposer(
-            backend=backend,
-            prompt=prompt,
-            max_attempts=config.attempts,
-            max_subtasks=config.max_subtasks,
-            fallback=config.fallback,
-            cache=cache,
-        )
-    return LLMDecomposer(
+    if vision and config.backend == "local":
+        backend = LocalVisionBackend(path=config.model_path, max_new_tokens=config.max_new_tokens)
+    # A VLM decomposer takes the LLM one's settings and adds the contact sheets of the frames.
+    decomposer = VLMDecomposer if vision else LLMDecomposer
+    return decomposer(
         backend=backend,
         prompt=prompt,
         max_attempts=config.attempts,

@@ -12,6 +12,7 @@ or misshapen tensor, an existing output without --overwrite).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -71,18 +72,9 @@ Overwrite = Annotated[bool, typer.Option("--overwrite", help="Replace an existin
 def run_convert(config: ConvertConfig) -> Path:
     from sam3d.annotate.teacher.weights import convert_checkpoint
 
-    return convert_checkpoint(
-        config.checkpoint,
-        config.out,
-        source=config.source,
-        trust_pickle=config.trust_pickle,
-        projection=config.projection,
-        mask_branch=config.mask_branch,
-        preset=config.preset,
-        num_heads=config.num_heads,
-        name=config.name,
-        overwrite=config.overwrite,
-    )
+    # The config's fields are convert_checkpoint's parameters, by name.
+    options = dataclasses.asdict(config)
+    return convert_checkpoint(options.pop("checkpoint"), options.pop("out"), **options)
 
 
 def run_init(config: InitConfig) -> Path:
@@ -90,13 +82,10 @@ def run_init(config: InitConfig) -> Path:
 
     if (config.out / TEACHER_WEIGHTS).exists() and not config.overwrite:
         raise TeacherError(f"{config.out} already holds a teacher; pass --overwrite to replace it")
-    return write_random_teacher(
-        config.out,
-        config.preset,
-        seed=config.seed,
-        projection=config.projection,
-        mask_branch=config.mask_branch,
-    )
+    # The other fields are write_random_teacher's parameters, by name (it always writes: checked above).
+    options = dataclasses.asdict(config)
+    del options["overwrite"]
+    return write_random_teacher(options.pop("out"), options.pop("preset"), **options)
 
 
 # SAM 3D's names for the parts a teacher folder may hold.
