@@ -53,6 +53,35 @@ def _tiny_vocab() -> dict[str, int]:
     return {t: i for i, t in enumerate(dict.fromkeys(tokens))}
 
 
+def _swin_backbone(embed_dim: int, depths, num_heads, window_size: int, image_size: int) -> dict:
+    """Grounding DINO's Swin backbone config: its last three stages are the detector's feature levels."""
+    return dict(
+        model_type="swin",
+        embed_dim=embed_dim,
+        depths=depths,
+        num_heads=num_heads,
+        window_size=window_size,
+        image_size=image_size,
+        out_indices=[2, 3, 4],
+        out_features=["stage2", "stage3", "stage4"],
+    )
+
+
+def _sam2_vision(image: int, embed_dim_per_stage: list[int], **hiera) -> dict:
+    """SAM2's vision config over a Hiera backbone at `image` px: the FPN takes the stages' widths, the
+    last stage's first, and feature maps at strides 4, 8 and 16."""
+    return dict(
+        backbone_config=dict(
+            model_type="sam2_hiera_det_model",
+            image_size=[image, image],
+            embed_dim_per_stage=embed_dim_per_stage,
+            **hiera,
+        ),
+        backbone_channel_list=embed_dim_per_stage[::-1],
+        backbone_feature_sizes=[[image // 4] * 2, [image // 8] * 2, [image // 16] * 2],
+    )
+
+
 def _tiny_detector(seed: int):
     import torch
     from transformers import (
@@ -65,16 +94,7 @@ def _tiny_detector(seed: int):
 
     vocab = _tiny_vocab()
     config = GroundingDinoConfig(
-        backbone_config=dict(
-            model_type="swin",
-            embed_dim=16,
-            depths=[1, 1, 1, 1],
-            num_heads=[1, 1, 1, 1],
-            window_size=4,
-            image_size=64,
-            out_indices=[2, 3, 4],
-            out_features=["stage2", "stage3", "stage4"],
-        ),
+        backbone_config=_swin_backbone(16, [1, 1, 1, 1], [1, 1, 1, 1], window_size=4, image_size=64),
         text_config=dict(
             model_type="bert",
             vocab_size=len(vocab),
@@ -115,23 +135,18 @@ def _tiny_segmenter(seed: int):
     from transformers.models.sam2_video.video_processing_sam2_video import Sam2VideoVideoProcessor
 
     hidden, image = 128, 128
-    vision = dict(
-        backbone_config=dict(
-            model_type="sam2_hiera_det_model",
-            hidden_size=16,
-            image_size=[image, image],
-            blocks_per_stage=[1, 1, 2, 1],
-            embed_dim_per_stage=[16, 32, 64, 128],
-            num_attention_heads_per_stage=[1, 1, 1, 1],
-            window_size_per_stage=[4, 4, 4, 4],
-            # A global block must not open a query-pooled stage (window 0 // stride divides by zero).
-            global_attention_blocks=[3],
-            window_positional_embedding_background_size=[2, 2],
-        ),
-        backbone_channel_list=[128, 64, 32, 16],
-        backbone_feature_sizes=[[image // 4] * 2, [image // 8] * 2, [image // 16] * 2],
-        fpn_hidden_size=hidden,
+    vision = _sam2_vision(
+        image,
+        [16, 32, 64, 128],
+        hidden_size=16,
+        blocks_per_stage=[1, 1, 2, 1],
+        num_attention_heads_per_stage=[1, 1, 1, 1],
+        window_size_per_stage=[4, 4, 4, 4],
+        # A global block must not open a query-pooled stage (window 0 // stride divides by zero).
+        global_attention_blocks=[3],
+        window_positional_embedding_background_size=[2, 2],
     )
+    vision["fpn_hidden_size"] = hidden
     config = Sam2VideoConfig(
         vision_config=vision,
         prompt_encoder_config=dict(
@@ -224,32 +239,18 @@ def real_size_configs(sam_px: int = 1024):
     from transformers import GroundingDinoConfig
 
     gd = GroundingDinoConfig(
-        backbone_config=dict(
-            model_type="swin",
-            embed_dim=128,
-            depths=[2, 2, 18, 2],
-            num_heads=[4, 8, 16, 32],
-            window_size=12,
-            image_size=384,
-            out_indices=[2, 3, 4],
-            out_features=["stage2", "stage3", "stage4"],
-        ),
+        backbone_config=_swin_backbone(128, [2, 2, 18, 2], [4, 8, 16, 32], window_size=12, image_size=384)
     )
-    vision = dict(
-        backbone_config=dict(
-            model_type="sam2_hiera_det_model",
-            hidden_size=144,
-            num_attention_heads=2,
-            image_size=[sam_px, sam_px],
-            blocks_per_stage=[2, 6, 36, 4],
-            embed_dim_per_stage=[144, 288, 576, 1152],
-            num_attention_heads_per_stage=[2, 4, 8, 16],
-            window_size_per_stage=[8, 4, 16, 8],
-            global_attention_blocks=[23, 33, 43],
-            window_positional_embedding_background_size=[7, 7],
-        ),
-        backbone_channel_list=[1152, 576, 288, 144],
-        backbone_feature_sizes=[[sam_px // 4] * 2, [sam_px // 8] * 2, [sam_px // 16] * 2],
+    vision = _sam2_vision(
+        sam_px,
+        [144, 288, 576, 1152],
+        hidden_size=144,
+        num_attention_heads=2,
+        blocks_per_stage=[2, 6, 36, 4],
+        num_attention_heads_per_stage=[2, 4, 8, 16],
+        window_size_per_stage=[8, 4, 16, 8],
+        global_attention_blocks=[23, 33, 43],
+        window_positional_embedding_background_size=[7, 7],
     )
     return gd, vision
 
