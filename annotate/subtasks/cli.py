@@ -13,6 +13,7 @@ from typing import Any
 
 import typer
 
+from sam3d import console
 from sam3d.annotate.subtasks.config import (
     SubtasksConfig,
     UsageError,
@@ -144,20 +145,18 @@ def _run_dataset(config: SubtasksConfig, decomposer) -> dict[str, Any]:
         episodes = list(LeRobotSource(root).episodes())
     else:
         episodes = list(read_lerobot_episodes(root))
-    if config.progress:
-        from rich.progress import track
-
-        it = track(episodes, description="subtasks", transient=True)
-    else:
-        it = episodes
     from sam3d.annotate.subtasks.decompose import DecompositionError
 
     records = []
-    for ep in it:
-        try:
-            records.append(step.subtasks(ep))
-        except DecompositionError as e:
-            raise DecompositionError(f"{root} episode {ep.episode_index}: {e}") from None
+    with console.progress(
+        "subtasks", total=len(episodes), unit="episode", transient=True, enabled=config.progress
+    ) as bar:
+        for ep in episodes:
+            try:
+                records.append(step.subtasks(ep))
+            except DecompositionError as e:
+                raise DecompositionError(f"{root} episode {ep.episode_index}: {e}") from None
+            bar.advance()
     if config.out is not None:
         for rec in records:
             atomic_write(
@@ -197,28 +196,29 @@ def subtasks(**options) -> None:
         cache_dir=None if options["no_cache"] else (cache_dir or default_cache_dir()),
         progress=not as_json and sys.stderr.isatty(),
     )
-    # ValueError too: an instruction the rules cannot parse is bad input (exit 2).
-    with user_errors(ValueError):
+    # ValueError too: an instruction the rules cannot parse is bad input (exit 2). A model's loading
+    # output (an LLM's, a VLM's) is discarded: the command has no folder of its own to log it in.
+    with user_errors(ValueError), console.library_log(None):
         result = run(config)
     if as_json:
         key = "subtasks" if "subtasks" in result else "episodes"
-        typer.echo(json.dumps({key: result[key]}, ensure_ascii=False))
+        console.result(json.dumps({key: result[key]}, ensure_ascii=False))
         return
     _print_table(result)
 
 
 def _print_table(result: dict[str, Any]) -> None:
-    from rich.console import Console
+    """The table is the command's result: printed with --quiet too."""
     from rich.table import Table
 
-    console = Console()
+    out = console.rich_console()
     if "subtasks" in result:
         table = Table("#", "text", "target", "destination", title=f"backend: {result['_backend']}")
         for i, s in enumerate(result["subtasks"]):
             table.add_row(str(i), s["text"], s["target"], s["destination"] or "-")
-        console.print(table)
+        out.print(table)
         if result.get("_note"):
-            console.print(f"[yellow]note:[/] {result['_note']}")
+            out.print(f"[yellow]note:[/] {result['_note']}")
         return
     table = Table("episode", "frames", "assignment", "subtasks (start-end: target -> destination)")
     for e in result["episodes"]:
@@ -227,7 +227,7 @@ def _print_table(result: dict[str, Any]) -> None:
             for s in e["subtasks"]
         ]
         table.add_row(str(e["episode_index"]), str(e["length"]), e["assignment"], "\n".join(parts))
-    console.print(table)
+    out.print(table)
 
 
 subtasks_app = typer.Typer(add_completion=False)

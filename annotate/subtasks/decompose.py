@@ -266,13 +266,13 @@ def decompose_many(
 ) -> dict[str, Decomposition]:
     """Decompose each distinct instruction once (episodes share instructions)."""
     unique = list(dict.fromkeys(i.strip() for i in instructions))
-    out: dict[str, Decomposition] = {}
-    if progress:
-        from rich.progress import track
+    from sam3d import console
 
-        it: Iterable[str] = track(unique, description=f"decomposing ({decomposer.label})")
-    else:
-        it = unique
-    for instruction in it:
-        out[instruction] = decomposer.decompose(instruction)
+    out: dict[str, Decomposition] = {}
+    with console.progress(
+        f"decomposing ({decomposer.label})", total=len(unique), unit="instruction", enabled=progress
+    ) as bar:
+        for instruction in unique:
+            out[instruction] = decomposer.decompose(instruction)
+            bar.advance()
     return out
