@@ -59,6 +59,11 @@ def _key(task: str) -> str:
     return " ".join(task.split())
 
 
+def _unknown_key(table: dict, known: set[str]) -> str | None:
+    """The first (in sorted order) key of a TOML table that is not one of `known`, or None."""
+    return min(set(table) - known, default=None)
+
+
 def load_task_map(path: str | Path) -> TaskMap:
     """Read and validate a task map; any deviation from the form is a `TaskMapError` naming the key."""
     path = Path(path)
@@ -69,9 +74,8 @@ def load_task_map(path: str | Path) -> TaskMap:
         data = tomllib.loads(path.read_text(encoding="utf-8"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
         raise TaskMapError(f"{where}: not valid TOML ({e})") from None
-    extra = sorted(set(data) - {"tasks"})
-    if extra:
-        raise TaskMapError(f"{where}: unknown key {extra[0]!r} (the map is a [tasks] table)")
+    if (extra := _unknown_key(data, {"tasks"})) is not None:
+        raise TaskMapError(f"{where}: unknown key {extra!r} (the map is a [tasks] table)")
     tasks = data.get("tasks")
     if not isinstance(tasks, dict) or not tasks:
         raise TaskMapError(f"{where}: needs a [tasks] table mapping task strings to instructions or subtasks")
@@ -91,9 +95,8 @@ def load_task_map(path: str | Path) -> TaskMap:
             continue
         if not isinstance(value, dict):
             raise TaskMapError(f"{at}: expected an instruction (a string) or a table with subtasks = [...]")
-        unknown = sorted(set(value) - {"subtasks"})
-        if unknown:
-            raise TaskMapError(f"{at}.{unknown[0]}: unknown key (a task's table holds subtasks = [...])")
+        if (unknown := _unknown_key(value, {"subtasks"})) is not None:
+            raise TaskMapError(f"{at}.{unknown}: unknown key (a task's table holds subtasks = [...])")
         items = value.get("subtasks")
         if not isinstance(items, list) or not items:
             raise TaskMapError(f"{at}.subtasks: expected a non-empty list of {{text, target, destination}}")
@@ -102,9 +105,8 @@ def load_task_map(path: str | Path) -> TaskMap:
             here = f"{at}.subtasks[{i}]"
             if not isinstance(item, dict):
                 raise TaskMapError(f"{here}: expected a table {{text, target, destination}}")
-            bad = sorted(set(item) - _SUBTASK_KEYS)
-            if bad:
-                raise TaskMapError(f"{here}.{bad[0]}: unknown key (text, target, destination)")
+            if (bad := _unknown_key(item, _SUBTASK_KEYS)) is not None:
+                raise TaskMapError(f"{here}.{bad}: unknown key (text, target, destination)")
             for name in ("text", "target"):
                 if not isinstance(item.get(name), str) or not item[name].strip():
                     raise TaskMapError(f"{here}.{name}: required, a non-empty string")
