@@ -91,7 +91,7 @@ def say(text: str) -> None:
 def result(text: str) -> None:
     """The final summary (where the results are): printed even with --quiet."""
     if is_terminal():
-        rich_console().print(text, markup=False, highlight=False, soft_wrap=True)
+        rich_console().print(text, markup=False, highlight=False, emoji=False, soft_wrap=True)
     else:
         _write(stdout(), text)
 
@@ -104,7 +104,8 @@ def error(text: str) -> None:
 
 
 def warn(text: str) -> None:
-    """A problem the user should see (not a failure) on stderr; printed even with --quiet."""
+    """A line on stderr, printed even with --quiet: a problem that is not a failure, or a message beside a
+    result that stdout carries alone (a report, JSON)."""
     _write(stderr(), text)
 
 

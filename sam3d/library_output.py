@@ -125,7 +125,10 @@ def library_log(path: str | os.PathLike | None) -> Iterator[Path | None]:
     previous = console.use_streams(*ours)
     redirected: list[tuple[int, int]] = []  # (fd, its saved duplicate)
     for fd in (1, 2):
-        saved = os.dup(fd)
+        try:
+            saved = os.dup(fd)
+        except OSError:  # closed (a daemon): nothing to redirect
+            continue
         os.dup2(log.fileno(), fd)
         redirected.append((fd, saved))
     handler = logging.StreamHandler(log)
@@ -171,8 +174,8 @@ def _std() -> tuple[tuple[int, IO[str]], tuple[int, IO[str]]]:
 
 def _writes_fd(stream: IO[str], fd: int) -> bool:
     try:
-        return stream.fileno() == fd
-    except (AttributeError, ValueError, io.UnsupportedOperation):
+        return stream.fileno() == fd and os.fstat(fd) is not None
+    except (AttributeError, ValueError, OSError):  # io.UnsupportedOperation is both
         return False
 
 

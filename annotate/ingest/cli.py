@@ -113,7 +113,7 @@ def _run_inspect(config: InspectConfig) -> None:
         console.result("\n".join(lines))
     if out is not None:
         atomic_write(out, report.mapping_text())
-        console.result(
+        console.warn(  # on stderr: stdout holds the report alone (JSON with --json)
             f"wrote the proposed mapping to {out}: check it, then `sam3d ingest convert {config.file} "
             f"--mapping {out} --out DIR`"
         )
