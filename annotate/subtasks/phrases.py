@@ -1,6 +1,6 @@
 """The words the subtask rules know, and the normalisation of a phrase into a detector phrase.
 
-Shared by the rule grammar (`rules.py`: clauses, objects, destinations) and by the check of LLM answers
+Shared by the rule grammar (`clauses.py`, `rules.py`: clauses, objects, destinations) and the check of LLM answers
 (`output.py`), so a target is normalised the same way whichever backend produced it.
 """
 
