@@ -1,7 +1,7 @@
 """The words the subtask rules know, and the normalisation of a phrase into a detector phrase.
 
-Shared by the rule grammar (`clauses.py`, `rules.py`: clauses, objects, destinations) and the check of LLM answers
-(`output.py`), so a target is normalised the same way whichever backend produced it.
+Shared by the rule grammar (`clauses.py`, `rules.py`: clauses, objects, destinations) and the check of
+LLM answers (`output.py`), so a target is normalised the same way whichever backend produced it.
 """
 
 from __future__ import annotations
