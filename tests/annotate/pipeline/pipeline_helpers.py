@@ -25,14 +25,17 @@ def verify_code(store: Path) -> int:
 
 def store_files(root: Path, skip_cache: bool = False) -> dict[str, bytes]:
     """Every file of a store by relative path; the manifest without its creation time; the summary (run
-    timings) left out. Everything else, token packs and the journal included, byte for byte."""
+    timings) and the libraries' log (written by the CLI, not by `run`) left out. Everything else, token
+    packs and the journal included, byte for byte."""
 
     out = {}
     for p in sorted(Path(root).rglob("*")):
         if not p.is_file():
             continue
         rel = p.relative_to(root).as_posix()
-        if rel == "annotate_summary.json" or (skip_cache and rel.startswith("step_cache/")):
+        if rel in ("annotate_summary.json", "annotate/annotate.log") or (
+            skip_cache and rel.startswith("step_cache/")
+        ):
             continue
         data = p.read_bytes()
         if rel == "manifest.json":
