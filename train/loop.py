@@ -119,15 +119,7 @@ def setup(cfg: TrainConfig) -> Training:
     start_run_folder(cfg, inputs, accelerator)
     main = accelerator.is_main_process
     log0 = console.say if main else (lambda *_: None)  # rank-0 logging, one place
-    verified = inputs.verified
-    log0(
-        f"store {inputs.store.root}: {verified.mode} verification of {verified.episodes} episode(s) passed"
-        + (
-            f" ({verified.bytes_hashed / 1e9:.3f} GB hashed at {verified.gb_per_s:.2f} GB/s)"
-            if verified.bytes_hashed
-            else ""
-        )
-    )
+    log0(f"store {inputs.store.root}: {inputs.verified.summary()}")
     if inputs.left_out:
         log0(
             f"--allow-incomplete: training on episodes {inputs.episodes}; left out (no targets): {inputs.left_out}"

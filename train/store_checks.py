@@ -80,6 +80,15 @@ class Verified:
     def gb_per_s(self) -> float:
         return self.bytes_hashed / 1e9 / self.seconds if self.seconds > 0 else 0.0
 
+    def summary(self) -> str:
+        """E.g. `full verification of 4 episode(s) passed (0.004 GB hashed at 0.08 GB/s)`."""
+        hashed = (
+            f" ({self.bytes_hashed / 1e9:.3f} GB hashed at {self.gb_per_s:.2f} GB/s)"
+            if self.bytes_hashed
+            else ""
+        )
+        return f"{self.mode} verification of {self.episodes} episode(s) passed{hashed}"
+
     def to_dict(self) -> dict:
         return {
             "mode": self.mode,
