@@ -8,7 +8,7 @@ sees it done. Metrics: success rate of completing >= k subtasks (k = 1..5) and t
 CALVIN is not on PyPI. It needs the `calvin_env` simulator and the `calvin_agent` package of the CALVIN
 repository, whose evaluation utilities (the sequences, the initial scene states, the task oracle and the
 validation instructions) are used here as they are, so the protocol is exactly the official one. See the
-README section "Evaluation" for the install.
+docs/eval.md ("CALVIN ABC->D") for the install.
 """
 
 from __future__ import annotations
