@@ -19,6 +19,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from sam3d import console
 from sam3d.annotate.pipeline import journal
 from sam3d.annotate.pipeline.cache import DEFAULT_DIR as DEFAULT_CACHE_DIR
 from sam3d.annotate.pipeline.config import AnnotateConfig, ConfigError
@@ -266,8 +267,8 @@ def finish(
             if started is not None:
                 _clear_cache_leftovers(Path(cfg.step_cache_dir), started)
     report = verify_store(out)
-    for p in report.problems:
-        echo(str(p))
+    for p in report.problems:  # problems are shown even with --quiet
+        console.warn(str(p))
     done = set(done_episodes(read_journal(out)[0]))
     summary = build_summary(
         out,

@@ -34,7 +34,7 @@ LLM_HELP = {
     "instruction": "Replace every episode's instruction with this one (e.g. when the dataset's task string "
     "is vague: 'pick and place').",
     "task_map": "TOML map from dataset task strings to instructions or explicit subtasks "
-    '([tasks] "pick and place" = "pick up the cube and place it in the box"; see the README). A task it '
+    '([tasks] "pick and place" = "pick up the cube and place it in the box"; see docs/subtasks.md). A task it '
     "does not name keeps its own text.",
     "url": "openai: the endpoint's base URL (…/v1; /chat/completions is appended; the API key is read from "
     "$OPENAI_API_KEY by default).",
