@@ -156,7 +156,7 @@ def test_every_make_target_the_docs_name_exists():
     for page in PAGES:
         text = page.read_text()
         named |= set(re.findall(r"`make ([a-z][\w-]*)", text))
-        for _, lang, code, _ in blocks(page):
+        for _, _, code, _ in blocks(page):
             for line in command_lines(code):
                 words = line.split()
                 if words[:1] == ["make"] and len(words) > 1 and not words[1].startswith("-"):

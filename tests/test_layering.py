@@ -146,7 +146,12 @@ def test_nothing_imports_by_the_old_names():
     bad = {f: n for f, n in bad.items() if n}
     assert not bad, bad
     # Module paths given to `python -m` in scripts and docs.
-    texts = [ROOT / "Makefile", ROOT / "README.md", *(ROOT / "docs").glob("*.md"), *(ROOT / "reproduce").glob("*.sh")]
+    texts = [
+        ROOT / "Makefile",
+        ROOT / "README.md",
+        *(ROOT / "docs").glob("*.md"),
+        *(ROOT / "reproduce").glob("*.sh"),
+    ]
     for t in texts:
         for old in OLD_NAMES:
             assert f"-m {old}" not in t.read_text(), f"{t.name}: `-m {old}`"

@@ -48,15 +48,8 @@ def run(cfg: TrainConfig) -> Path:
     t = setup(cfg)
     step, consumed = t.start_step, t.start_micro_batches
     t.model.train()
-    # Rank 0 shows the bar; the other processes keep a silent one.
-    shown = (
-        console.progress("train", cfg.steps, "step")
-        if t.main
-        else nullcontext(console.Bar("train", cfg.steps, "step"))
-    )
-    with shown as bar:
-        bar.update(completed=step)
-
+    # Rank 0 shows the bar (a resumed run's eta counts only this run's steps); the others keep it silent.
+    with console.progress("train", cfg.steps, "step", initial=step, enabled=t.main) as bar:
         # ---- the loop
         while step < cfg.steps:
             t0 = time.perf_counter()
