@@ -111,20 +111,30 @@ def command_of(args: list[str]) -> tuple[str, click.Command, click.Context, list
 
 
 @cache
-def help_text(path: str) -> str:
+def help_options(path: str) -> frozenset[str]:
+    """The option names `sam3d PATH --help` lists (each option's names as its help line shows them, not
+    every `--flag` its text mentions: `--gpu`'s help names `--dry-run`)."""
     _, cmd, ctx, _ = command_of(path.split()[1:])
-    return cmd.get_help(ctx)
+    text = cmd.get_help(ctx)
+    names = set()
+    for param in cmd.get_params(ctx):
+        record = param.get_help_record(ctx)
+        if record is None:  # an argument, or a hidden option
+            continue
+        assert record[0].split()[0].rstrip(",") in text  # what --help prints
+        names |= {n for n in (*param.opts, *param.secondary_opts) if n.startswith("-")}
+    return frozenset(names)
 
 
 def flags_missing(args: list[str]) -> tuple[str, list[str]]:
-    path, cmd, _, rest = command_of(args)
-    text = help_text(path)
+    path, _, _, rest = command_of(args)
+    names = help_options(path)
     missing = []
     for word in rest:
         if not word.startswith("--") or word == "--":
             continue
         flag = word.split("=", 1)[0]
-        if not re.search(rf"(?<![\w-]){re.escape(flag)}(?![\w-])", text):
+        if flag not in names:
             missing.append(flag)
     return path, missing
 
@@ -145,6 +155,9 @@ def test_every_sam3d_line_uses_flags_its_help_lists():
 def test_the_check_catches_a_renamed_flag_and_command():
     assert flags_missing(["annotate", "data", "--out", "x", "--preset", "tiny"])[1] == []
     assert flags_missing(["annotate", "data", "--outt", "x"])[1] == ["--outt"]
+    # A flag only mentioned in another option's help text is not an option.
+    assert "--dry-run" in help_options("sam3d annotate")
+    assert flags_missing(["verify", "store", "--dry-run"])[1] == ["--dry-run"]
     assert flags_missing(["teacher", "convert", "a.ckpt", "--trust-pickle"]) == ("sam3d teacher convert", [])
     assert command_of(["no-such-command", "--x"])[0] == "sam3d"
 
