@@ -24,9 +24,11 @@ help:  ## list the targets
 $(STAMP): pyproject.toml constraints.txt
 	@test -n "$(PYTHON312)" || { echo "error: no Python 3.12 found (PATH or pyenv). Install one, or pass PYTHON312=/path/to/python3.12" >&2; exit 1; }
 	@test -x $(PY) || { echo "creating $(VENV) with $(PYTHON312)"; "$(PYTHON312)" -m venv $(VENV); }
-	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -c constraints.txt setuptools wheel
-	$(PY) -m pip install -q -c constraints.txt -e '.[dev,libero]'
+	@echo "installing the pinned dependency set into $(VENV) (a few minutes the first time; pip's output: $(VENV)/install.log)"
+	@{ $(PY) -m pip install -q --upgrade pip \
+	  && $(PY) -m pip install -q -c constraints.txt setuptools wheel \
+	  && $(PY) -m pip install -q -c constraints.txt -e '.[dev,libero]'; } > $(VENV)/install.log 2>&1 \
+	  || { tail -n 40 $(VENV)/install.log >&2; echo "error: the install failed; pip's whole output: $(VENV)/install.log" >&2; exit 1; }
 	@rm -f $(VENV)/.sam3d-installed-*; touch $@
 
 install: $(STAMP)  ## make the venv (Python 3.12) and install the package editable with the dev and libero extras
