@@ -160,15 +160,19 @@ class _PlainBar(Bar):
     def __init__(self, description, total, unit, initial, every: float):
         super().__init__(description, total, unit, initial)
         self.every, self._printed = every, self.started
+        self._shown: tuple | None = None  # the (count, status) of the last line printed
+
+    def _print(self) -> None:
+        self._printed, self._shown = time.perf_counter(), (self.completed, self.status)
+        _write(stdout(), self.line())
 
     def _changed(self) -> None:
-        now = time.perf_counter()
-        if now - self._printed >= self.every:
-            self._printed = now
-            _write(stdout(), self.line())
+        if time.perf_counter() - self._printed >= self.every:
+            self._print()
 
     def _close(self) -> None:
-        _write(stdout(), self.line())
+        if self._shown != (self.completed, self.status):  # the last line, unless it was just printed
+            self._print()
 
 
 class _RichBar(Bar):

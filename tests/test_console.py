@@ -33,7 +33,8 @@ def test_progress_off_a_terminal_prints_plain_lines_and_a_last_one(capsys):
     out = capsys.readouterr().out
     assert "\r" not in out
     lines = out.splitlines()
-    assert len(lines) == 5, out  # one per change (every=0), and one at the end
+    # One per change (every=0); the end repeats no line it has just printed.
+    assert len(lines) == 4, out
     assert re.fullmatch(rf"verify store \(full\): 1/3 episode, {ELAPSED}, eta \d+(\.\d)?s", lines[0])
     assert re.fullmatch(rf"verify store \(full\): 3/3 episode, {ELAPSED}, loss 0\.12", lines[-1])
 

@@ -159,10 +159,11 @@ def run(
     finished = 0
     fields = {"rate": "-", "speed": "-", "eta": "-", "now": ""}
 
-    def show() -> None:
+    def show(advance: int = 0) -> None:
         bar.update(
+            completed=bar.completed + advance,
             status=f"success {fields['rate']}, {fields['speed']} ep/min, ETA (all suites) {fields['eta']}"
-            + (f", now {fields['now']}" if fields["now"] else "")
+            + (f", now {fields['now']}" if fields["now"] else ""),
         )
 
     def on_start(job: Job) -> None:
@@ -178,8 +179,7 @@ def run(
         fields["rate"] = f"{100 * sum(r.success for r in done) / len(done):.1f}%"
         fields["speed"] = f"{per_min:.2f}"
         fields["eta"] = _hms(60 * (total - len(journal.done)) / per_min)
-        bar.advance()
-        show()
+        show(advance=1)  # the count and its figures in one update: a printed line never mixes the two
         left[(res.suite, res.task_id)] -= 1
         if not left[(res.suite, res.task_id)]:
             write_outputs()  # after every task, as its last trial lands

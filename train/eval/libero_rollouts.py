@@ -135,12 +135,16 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--steps", type=int, default=24, help="frames per episode")
     p.add_argument("--seed", type=int, default=0, help="seed of the scripted policy's noise")
     a = p.parse_args(argv)
+    # The simulator's and the video encoder's own output goes beside the dataset, not to the terminal.
+    log = a.out.parent / f"{a.out.name}.rollouts.log"
     try:
-        ds = write_rollout_dataset(a.out, a.suite, tuple(a.tasks), a.episodes, a.steps, a.seed)
+        with console.library_log(log):
+            ds = write_rollout_dataset(a.out, a.suite, tuple(a.tasks), a.episodes, a.steps, a.seed)
     except (LiberoUnavailable, FileExistsError, ValueError) as e:
         raise SystemExit(f"error: {e}") from e
     console.result(
-        f"wrote {ds.meta.total_episodes} episodes, {ds.meta.total_frames} frames, {len(ds.meta.tasks)} tasks to {a.out}"
+        f"wrote {ds.meta.total_episodes} episodes, {ds.meta.total_frames} frames, {len(ds.meta.tasks)} tasks "
+        f"to {a.out} (library output {log})"
     )
 
 
