@@ -1,9 +1,10 @@
 """The CLI core every command shares: one way to fail, one mapping from error to exit code, the options
 several commands take, and a config built from a command's options.
 
-A command is only a shell (docs/development.md, "Code style"): its options are named as the fields of the frozen config they set
-and take their defaults from it, so an option's name, default and help are each written once; the
-command builds the config with `config_from` and calls a pure `run`, inside `user_errors()`.
+A command is only a shell (docs/development.md, "Code style"): its options are named as the fields of
+the frozen config they set and take their defaults from it, so an option's name, default and help are
+each written once; the command builds the config with `config_from` and calls a pure `run`, inside
+`user_errors()`.
 """
 
 from __future__ import annotations
