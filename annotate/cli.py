@@ -62,6 +62,8 @@ OPTIONS = {
     "llm_url": LLM_HELP["url"],
     "llm_model_path": LLM_HELP["model_path"],
     "llm_fallback": LLM_HELP["fallback"],
+    "edits": "Edits file (TOML, `sam3d review` writes one) of per-episode corrections: rejections, subtasks, "
+    "boundaries, targets; re-annotates only the episodes whose edits changed (docs/review.md).",
     "max_subtasks": "More subtasks than this for one instruction is an error (rules) or an invalid answer (LLM).",
     "detector": "Grounding DINO hub id or local folder (default: the preset's).",
     "segmenter": "SAM2.1 hub id or local folder (default: the preset's).",

@@ -194,6 +194,21 @@ class Manifest(_Model):
         if isinstance(rule, dict) and "fallback" not in rule:
             data = dict(data, token_mask=dict(rule, fallback="none"))
         return data
+class EditsRecord(_Model):
+    """The edits file a store's supervision was corrected with (`sam3d annotate --edits`)."""
+
+    path: str = Field(description="The edits file as applied (absolute); it lives outside the store.")
+    sha256: str = Field(description="sha256 of the file's bytes as applied: `sam3d verify` compares it.")
+    rejected: list[int] = Field(
+        default_factory=list, description="Episodes rejected (journalled `rejected`; not trained on)."
+    )
+    supervision: dict[int, str] = Field(
+        default_factory=dict,
+        description="Episode -> digest of its subtasks/boundaries/target edits as applied: a later "
+        "--edits run re-annotates the episodes whose digest changes.",
+    )
+
+
 
     @field_validator("format_version")
     @classmethod
@@ -210,6 +225,15 @@ class Manifest(_Model):
 
     @field_validator("cameras")
     @classmethod
+    edits: EditsRecord | None = Field(None, description="The review edits applied, if any.")
+
+    @model_serializer(mode="wrap")
+    def _no_edits_key(self, handler):
+        # A store without edits is written exactly as before the field existed.
+        d = handler(self)
+        if self.edits is None:
+            d.pop("edits", None)
+        return d
     def _camera_keys(cls, v: list[str]) -> list[str]:
         if not v:
             raise ValueError("a store needs at least one camera")

@@ -156,9 +156,11 @@ FRAME_ROWS_SCHEMA = pa.schema(
 
 class JournalEntry(_Model):
     """One line of `journal.jsonl`. An episode is done only when its `done` line, listing every file with
-    its sha256, is in the journal; a `started` line without a `done` marks work a rerun redoes."""
+    its sha256, is in the journal; a `started` line without a `done` marks work a rerun redoes. A
+    `rejected` line marks a done episode a reviewer rejected (`sam3d annotate --edits`): it stays in the
+    store and is not trained on."""
 
-    event: Literal["started", "done"]
+    event: Literal["started", "done", "rejected"]
     episode_index: int = Field(ge=0)
     files: dict[str, str] = Field(
         default_factory=dict, description="Store-relative path -> sha256 (done only)."

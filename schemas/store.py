@@ -87,6 +87,11 @@ def done_episodes(entries: Iterable[JournalEntry]) -> dict[int, JournalEntry]:
     return {e.episode_index: e for e in entries if e.event == "done"}
 
 
+def rejected_episodes(entries: Iterable[JournalEntry]) -> list[int]:
+    """Episodes the journal marks rejected (an edits file's `status = "rejected"`), sorted."""
+    return sorted({e.episode_index for e in entries if e.event == "rejected"})
+
+
 class StoreWriter:
     """Writes episodes into a store, atomically and journalled.
 
@@ -228,7 +233,8 @@ def _parquet_bytes(table: pa.Table) -> bytes:
 
 def _manifest_diff(a: Manifest, b: Manifest) -> str:
     da, db = a.model_dump(mode="json"), b.model_dump(mode="json")
-    keys = [k for k in da if k not in ("created",) and da[k] != db.get(k)]
+    # The edits applied (`Manifest.edits`) change what a store holds, not how it is made.
+    keys = [k for k in da if k not in ("created", "edits") and da[k] != db.get(k)]
     return ", ".join(f"{k} differs" for k in keys)
 
 

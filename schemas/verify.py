@@ -21,7 +21,7 @@ from sam3d.schemas import codec, layout
 from sam3d.schemas.fileio import sha256_file
 from sam3d.schemas.manifest import Manifest
 from sam3d.schemas.records import FRAME_ROWS_SCHEMA, EpisodeSubtasks, JournalEntry
-from sam3d.schemas.store import StoreError, done_episodes, read_journal, read_manifest
+from sam3d.schemas.store import StoreError, done_episodes, read_journal, read_manifest, rejected_episodes
 from sam3d.schemas.version import IncompatibleStoreError
 
 COMPLETE, CORRUPT, INCOMPLETE = 0, 1, 3
@@ -104,11 +104,37 @@ def verify_store(
             "the converted LeRobot dataset is missing (meta/info.json)",
             corrupt=not missing and not (started - set(done)),
         )
+    _verify_edits(root, manifest, entries, report)
     for n, e in enumerate(sorted(set(done) & planned)):
         _verify_episode(root, manifest, done[e], report, checksums)
         if progress:
             progress(n + 1, len(done))
     return report
+
+
+def _verify_edits(root: Path, m: Manifest, entries: list[JournalEntry], report: Report) -> None:
+    """The journal's rejection marks against the manifest's edits record, and that record's sha256 against
+    the edits file (when it is where it was applied from: it lives outside the store)."""
+    marks, record = rejected_episodes(entries), m.edits
+    if record is None:
+        if marks:
+            report.add(
+                root / layout.JOURNAL, f"episodes {marks} marked rejected, the manifest records no edits"
+            )
+        return
+    if marks != record.rejected:
+        report.add(
+            root / layout.JOURNAL,
+            f"episodes marked rejected {marks} differ from the manifest's edits record {record.rejected}",
+        )
+    path = Path(record.path)
+    if path.is_file() and sha256_file(path) != record.sha256:
+        report.add(
+            path,
+            "the edits file changed since it was applied (sha256 differs from the manifest's); apply it with "
+            f"`sam3d annotate ... --out {root} --edits {path}`",
+            corrupt=False,
+        )
 
 
 def _verify_episode(root: Path, m: Manifest, entry: JournalEntry, report: Report, checksums: bool) -> None:

@@ -8,18 +8,18 @@ writer per process and the order of its lines does not depend on which worker fi
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from sam3d.annotate.pipeline.cache import StepCache
+from sam3d.annotate.pipeline.cache import StepCache, encode
 from sam3d.annotate.pipeline.step import KINDS, EpisodeWork, Step, step_key
 from sam3d.errors import FailedError
 from sam3d.schemas import codec, grid
-from sam3d.schemas.fileio import atomic_write
+from sam3d.schemas.fileio import atomic_write, sha256_bytes
 from sam3d.schemas.records import EpisodeSubtasks
 
 
@@ -68,6 +68,9 @@ class EpisodeAnnotator:
     cache: StepCache | None
     fingerprint: str  # the source dataset's, part of every cache key
     cameras: tuple[str, ...]
+    # (episode, the subtasks step's output) -> the reviewer's version of it, or None: no edit
+    # (`annotate.review.apply.revise`); the steps after it key their cache on what it returns.
+    revise: Callable[[Any, EpisodeSubtasks], EpisodeSubtasks | None] | None = None
 
     def __post_init__(self) -> None:
         self._keys = {s.name: step_key(s) for s in self.steps}
@@ -112,6 +115,11 @@ class EpisodeAnnotator:
                 hits[step.name] = False
             for k, v in step_calls.items():
                 calls[k] = calls.get(k, 0) + int(v)
+            if step.name == "subtasks" and self.revise is not None:
+                revised = self.revise(episode, work.outputs["subtasks"])
+                if revised is not None:
+                    work.outputs["subtasks"] = revised
+                    digests["subtasks"] = sha256_bytes(encode(step.dump(revised)))
         t0 = time.perf_counter()
         result = self._assemble(work, calls)
         seconds["assemble"] = time.perf_counter() - t0

@@ -73,6 +73,7 @@ class AnnotateConfig:
     task_map: Path | None = SubtasksConfig.task_map  # TOML: task string -> instruction or subtasks
     # grounding
     detector: str | None = None  # hub id or folder; None: the preset's
+    edits: Path | None = None  # a reviewer's edits file (annotate.review.edits): per-episode corrections
     segmenter: str | None = None
     box_threshold: float = GroundingConfig.box_threshold
     text_threshold: float = GroundingConfig.text_threshold

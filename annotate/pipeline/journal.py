@@ -11,7 +11,8 @@ Around it this module adds what a resumable, sharded run needs:
   a `done` whose files a rerun rewrites identically);
 - `canonicalise`: once every planned episode is done, the journal is rewritten as one `started` + `done`
   pair per episode in episode order. That is exactly what an uninterrupted local run writes, so a store
-  finished after kills, by shards in any order or by Ray workers is byte-identical to it.
+  finished after kills, by shards in any order or by Ray workers is byte-identical to it; then one
+  `rejected` line per episode an edits file rejects.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ from pathlib import Path
 from sam3d.schemas import layout
 from sam3d.schemas.fileio import atomic_write
 from sam3d.schemas.records import JournalEntry
-from sam3d.schemas.store import done_episodes, read_journal, repair_journal
+from sam3d.schemas.store import done_episodes, read_journal, rejected_episodes, repair_journal
 
 LOCK_FILE = "journal.lock"
 
@@ -52,9 +53,9 @@ def repair(root: str | Path) -> bool:
     return repair_journal(root)
 
 
-def canonicalise(root: str | Path, planned: list[int]) -> bool:
-    """If every planned episode is done, rewrite the journal canonically (call under `journal_lock`).
-    Returns whether the store is complete."""
+def canonicalise(root: str | Path, planned: list[int], rejected: list[int] | None = None) -> bool:
+    """If every planned episode is done, rewrite the journal canonically (call under `journal_lock`), the
+    `rejected` marks last (None: the ones it has). Returns whether the store is complete."""
     root = Path(root)
     entries, _ = read_journal(root)
     done = done_episodes(entries)
@@ -63,6 +64,8 @@ def canonicalise(root: str | Path, planned: list[int]) -> bool:
     canonical = []
     for e in sorted(done):
         canonical += [JournalEntry(event="started", episode_index=e), done[e]]
+    marks = rejected_episodes(entries) if rejected is None else sorted(rejected)
+    canonical += [JournalEntry(event="rejected", episode_index=e) for e in marks]
     if canonical != entries:
         _write(root, canonical)
     return True

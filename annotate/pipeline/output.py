@@ -74,8 +74,9 @@ def open_writer(out: Path, manifest: Manifest) -> StoreWriter:
     if path.exists():
         old = read_manifest(out)
         a, b = old.model_dump(mode="json"), manifest.model_dump(mode="json")
-        if {k: v for k, v in a.items() if k not in ("created", "episodes")} == {
-            k: v for k, v in b.items() if k not in ("created", "episodes")
+        same = ("created", "episodes", "edits")  # what a resume or an extension may change
+        if {k: v for k, v in a.items() if k not in same} == {
+            k: v for k, v in b.items() if k not in same
         } and old.episodes != manifest.episodes:
             merged = old.model_copy(update={"episodes": sorted(set(old.episodes) | set(manifest.episodes))})
             atomic_write(path, merged.to_json().encode())

@@ -23,7 +23,7 @@ from sam3d import console
 from sam3d.annotate.pipeline import journal
 from sam3d.annotate.pipeline.cache import DEFAULT_DIR as DEFAULT_CACHE_DIR
 from sam3d.annotate.pipeline.config import AnnotateConfig, ConfigError
-from sam3d.annotate.pipeline.dataset import ensure_lerobot, open_view
+from sam3d.annotate.pipeline.dataset import ensure_lerobot, open_view, select_present
 from sam3d.annotate.pipeline.output import STORE_FILES, check_out, clear_store, leave_as_found, open_writer
 from sam3d.annotate.pipeline.summary import (
     SUMMARY,
@@ -31,6 +31,7 @@ from sam3d.annotate.pipeline.summary import (
     RunTotals,
     build_summary,
     format_summary,
+    read_records,
     record_path,
 )
 from sam3d.errors import EXIT_BAD_INPUT, exit_code_of
@@ -113,17 +114,24 @@ def _run(cfg: AnnotateConfig, echo) -> dict[str, Any]:
     if root is None and repo_id is None:  # a dry run over a bag / MCAP not converted yet
         return _dry_run_unconverted(cfg, echo)
     view = open_view(
-        root, repo_id, kind, ds_root, str(Path(cfg.dataset).resolve()) if repo_id is None else cfg.dataset
+        root,
+        repo_id,
+        kind,
+        ds_root,
+        str(Path(cfg.dataset).resolve()) if repo_id is None else cfg.dataset,
+        state_key=cfg.state_key,
+        action_key=cfg.action_key,
     )
-    selection = cfg.episodes.select(
-        sorted(view.episodes), view.source.path or view.source.repo_id or cfg.dataset
+    selection = select_present(
+        cfg.episodes, view, view.source.path or view.source.repo_id or cfg.dataset, echo
     )
-    cameras = tuple(cfg.cameras) if cfg.cameras else view.cameras
-    unknown = [c for c in cameras if c not in view.cameras]
+    unknown = [c for c in cfg.cameras or () if c not in view.cameras]
     if unknown:
         raise ConfigError(
-            f"--camera {unknown[0]}: not a camera of {view.root} (cameras: {', '.join(view.cameras)})"
+            f"--camera-keys {unknown[0]}: not a camera of {view.root} (cameras: {', '.join(view.cameras)})"
         )
+    # The dataset's order whatever the option's: the order lerobot gives pi0's image inputs.
+    cameras = tuple(c for c in view.cameras if c in cfg.cameras) if cfg.cameras else view.cameras
     mine = cfg.shard.select(selection)
     grid = StudentGrid()
 
@@ -149,6 +157,11 @@ def _run(cfg: AnnotateConfig, echo) -> dict[str, Any]:
 
     subtask_step = build_subtask_step(cfg)
     _check_instructions(subtask_step, view, mine)
+    plan = None
+    if cfg.edits is not None:
+        from sam3d.annotate.review.apply import plan_for_run
+
+        plan = plan_for_run(cfg, out, view, selection, subtask_step)
     if cfg.overwrite and out.is_dir() and {p.name for p in out.iterdir()} & STORE_FILES:
         echo(f"--overwrite: removing the store in {out} (the step cache is kept)")
         clear_store(out)
@@ -165,7 +178,8 @@ def _run(cfg: AnnotateConfig, echo) -> dict[str, Any]:
         writer = open_writer(out, manifest)
     planned = list(writer.manifest.episodes)
     done_before = set(writer.done)
-    todo = [e for e in mine if e not in done_before]
+    # An edits file re-runs the finished episodes whose subtasks, boundaries or targets it changed.
+    todo = [e for e in mine if e not in done_before or (plan is not None and e in plan.rerun)]
     if len(todo) < len(mine):
         echo(f"resuming: {len(mine) - len(todo)} of {len(mine)} episodes already done, {len(todo)} to go")
 
@@ -200,11 +214,15 @@ def _run(cfg: AnnotateConfig, echo) -> dict[str, Any]:
             from sam3d.annotate.pipeline.executors import run_local
 
             annotator = EpisodeAnnotator(
-                steps, StepCache(cfg.step_cache_dir), view.source.fingerprint, cameras
+                steps,
+                StepCache(cfg.step_cache_dir),
+                view.source.fingerprint,
+                cameras,
+                plan.reviser(subtask_step) if plan else None,
             )
             run_local(annotator, view.episodes_of, todo, on_start, bg.submit)
 
-    return finish(cfg, out, selection, planned, totals, echo, started)
+    return finish(cfg, out, selection, planned, totals, echo, started, plan)
 
 
 class BackgroundWriter:
@@ -255,13 +273,19 @@ def finish(
     totals: RunTotals,
     echo,
     started: float | None = None,
+    plan=None,
 ) -> dict:
-    """Canonical journal (when complete), verify, summary. `started`: when this run began (`time.time()`)."""
+    """Canonical journal (when complete), verify, summary. `started`: when this run began (`time.time()`);
+    `plan`: the edits applied (`annotate.review.apply.EditPlan`), whose marks go in the journal and the
+    manifest once the store is complete."""
     from sam3d.schemas.store import done_episodes, read_journal
     from sam3d.schemas.verify import verify_store
 
     with journal.journal_lock(out):
-        complete = journal.canonicalise(out, planned)
+        complete = journal.canonicalise(out, planned, plan.edits.rejected if plan is not None else None)
+        if complete and plan is not None:
+            m = read_manifest(out)
+            atomic_write(out / layout.MANIFEST, m.model_copy(update={"edits": plan.record()}).to_json())
         if complete:  # every writer is done: what is left of killed writes goes
             remove_temporaries(out, skip=(DEFAULT_CACHE_DIR,))
             if started is not None:
@@ -277,9 +301,20 @@ def finish(
         totals,
         {"verify": report.exit_code, "complete": complete, "config": cfg.to_json_dict()},
     )
+    if plan is not None:
+        lengths = {e: r["frames"] for e, r in read_records(out, plan.rerun).items()}
+        summary["edits"] = {
+            "file": str(plan.path),
+            "sha256": plan.sha256,
+            "recomputed": {str(e): why for e, why in plan.rerun.items()},
+            "marked": {str(e): m for e, m in plan.marked.items()},
+            "rejected": plan.edits.rejected,
+        }
     with journal.journal_lock(out):  # shards finishing together: one summary write at a time
         atomic_write(out / SUMMARY, (json.dumps(summary, indent=1) + "\n").encode())
     echo(format_summary(summary))
+    if plan is not None:
+        echo("\n".join(plan.lines(lengths)))
     verdict = {0: "complete", 3: "incomplete (resumable)", 1: "CORRUPT"}[report.exit_code]
     echo(f"sam3d verify {out}: {verdict} ({report.episodes_done}/{report.episodes_planned} episodes)")
     return summary

@@ -97,36 +97,42 @@ def load_task_map(path: str | Path) -> TaskMap:
             raise TaskMapError(f"{at}: expected an instruction (a string) or a table with subtasks = [...]")
         if (unknown := _unknown_key(value, {"subtasks"})) is not None:
             raise TaskMapError(f"{at}.{unknown}: unknown key (a task's table holds subtasks = [...])")
-        items = value.get("subtasks")
-        if not isinstance(items, list) or not items:
-            raise TaskMapError(f"{at}.subtasks: expected a non-empty list of {{text, target, destination}}")
-        specs = []
-        for i, item in enumerate(items):
-            here = f"{at}.subtasks[{i}]"
-            if not isinstance(item, dict):
-                raise TaskMapError(f"{here}: expected a table {{text, target, destination}}")
-            if (bad := _unknown_key(item, _SUBTASK_KEYS)) is not None:
-                raise TaskMapError(f"{here}.{bad}: unknown key (text, target, destination)")
-            for name in ("text", "target"):
-                if not isinstance(item.get(name), str) or not item[name].strip():
-                    raise TaskMapError(f"{here}.{name}: required, a non-empty string")
-            dest = item.get("destination")
-            if dest is not None and (not isinstance(dest, str) or not dest.strip()):
-                raise TaskMapError(f"{here}.destination: a non-empty string when given")
-            target = clean_phrase(item["target"].lower())
-            if not target:
-                raise TaskMapError(f"{here}.target: {item['target']!r} names no object")
-            text = " ".join(item["text"].split())
-            specs.append(
-                SubtaskSpec(
-                    text=text,
-                    target=target,
-                    destination=clean_phrase(dest.lower()) or None if dest else None,
-                    kind=subtask_kind(text, target),
-                )
-            )
-        out[_key(task)] = tuple(specs)
+        out[_key(task)] = parse_subtasks(value.get("subtasks"), f"{at}.subtasks", TaskMapError)
     return TaskMap(path=path, tasks=out)
+
+
+def parse_subtasks(items: Any, at: str, error: type[Exception]) -> tuple[SubtaskSpec, ...]:
+    """A TOML list of `{text, target, destination}` tables -> subtask specs (each with the kind its text
+    implies); anything else is `error` naming the item and key under `at` (a task map's or an edits
+    file's `subtasks`)."""
+    if not isinstance(items, list) or not items:
+        raise error(f"{at}: expected a non-empty list of {{text, target, destination}}")
+    specs = []
+    for i, item in enumerate(items):
+        here = f"{at}[{i}]"
+        if not isinstance(item, dict):
+            raise error(f"{here}: expected a table {{text, target, destination}}")
+        if (bad := _unknown_key(item, _SUBTASK_KEYS)) is not None:
+            raise error(f"{here}.{bad}: unknown key (text, target, destination)")
+        for name in ("text", "target"):
+            if not isinstance(item.get(name), str) or not item[name].strip():
+                raise error(f"{here}.{name}: required, a non-empty string")
+        dest = item.get("destination")
+        if dest is not None and (not isinstance(dest, str) or not dest.strip()):
+            raise error(f"{here}.destination: a non-empty string when given")
+        target = clean_phrase(item["target"].lower())
+        if not target:
+            raise error(f"{here}.target: {item['target']!r} names no object")
+        text = " ".join(item["text"].split())
+        specs.append(
+            SubtaskSpec(
+                text=text,
+                target=target,
+                destination=clean_phrase(dest.lower()) or None if dest else None,
+                kind=subtask_kind(text, target),
+            )
+        )
+    return tuple(specs)
 
 
 @dataclass(frozen=True)

@@ -154,16 +154,35 @@ class SubtaskStep:
         length = int(episode.length)
         if length < 1:
             raise ValueError(f"episode {episode.episode_index} has no frames")
-        cfg = self.assignment
-        full, names = _full_state(episode, length)
-        state = _gripper_channel(getattr(episode, "state", None), getattr(episode, "state_names", None), cfg)
-        action = _gripper_channel(
-            getattr(episode, "action", None), getattr(episode, "action_names", None), cfg
-        )
+        state, action, full, names = self._signals(episode)
         spans = [s for s in (getattr(episode, "spans", None) or ()) if getattr(s, "text", "").strip()]
         if len(spans) >= 2:
             return self._from_spans(episode, spans, state, action, full, names)
         d, answers = self._decompose(episode.instruction, episode)
+        return self._assigned(episode, d, state, action, full, names), answers
+
+    def with_subtasks(
+        self, episode: SubtaskEpisode, specs: Sequence[SubtaskSpec], backend: str
+    ) -> EpisodeSubtasks:
+        """The episode's frames assigned to these subtasks (a reviewer's, from an edits file) instead of
+        the decomposer's, as the step assigns its own."""
+        d = Decomposition(tuple(specs), backend=backend, instruction=", then ".join(s.text for s in specs))
+        return self._assigned(episode, d, *self._signals(episode))
+
+    def _signals(self, episode: SubtaskEpisode) -> tuple:
+        """(gripper state channel, gripper action channel, whole state, its names) of the episode."""
+        cfg = self.assignment
+        full, names = _full_state(episode, int(episode.length))
+        state = _gripper_channel(getattr(episode, "state", None), getattr(episode, "state_names", None), cfg)
+        action = _gripper_channel(
+            getattr(episode, "action", None), getattr(episode, "action_names", None), cfg
+        )
+        return state, action, full, names
+
+    def _assigned(
+        self, episode: SubtaskEpisode, d: Decomposition, state, action, full, names
+    ) -> EpisodeSubtasks:
+        length, cfg = int(episode.length), self.assignment
         specs = with_kinds(d.subtasks)
         notes = [d.note] if d.note else []
         vlm = getattr(d, "spans", None)
@@ -185,7 +204,7 @@ class SubtaskStep:
         if a.note:
             notes.append(a.note)
         instruction, source = _instructions(episode.instruction, d)
-        record = EpisodeSubtasks(
+        return EpisodeSubtasks(
             episode_index=episode.episode_index,
             instruction=instruction,
             source_instruction=source,
@@ -196,7 +215,6 @@ class SubtaskStep:
             boundaries=list(a.evidence) if len(specs) > 1 else [],
             note="; ".join(notes) or None,
         )
-        return record, answers
 
     def _from_spans(
         self, episode: SubtaskEpisode, spans: list, state, action, full, names
