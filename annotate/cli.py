@@ -49,22 +49,30 @@ OPTIONS = {
     "mapping": "Topic mapping (TOML) for bag / MCAP inputs; "
     "`sam3d ingest inspect FILE --mapping-out M.toml` proposes one.",
     "cameras": typer.Option(
+        "--camera-keys",
         "--camera",
-        help="Camera feature key to annotate (repeatable; default: every camera, in the dataset's order).",
+        help="Camera feature keys to annotate, any key (repeatable or comma-separated; default: every video "
+        "or image feature, in the dataset's order, the order pi0 takes them).",
     ),
+    "state_key": "Dataset feature that is the state (default: observation.state, then state, then the only "
+    "float vector that looks like a state).",
+    "action_key": "Dataset feature that is the action (default: action, then actions, then the only float "
+    "vector named like an action).",
     "device": DEVICE_HELP,
     "dtype": "Model dtype: auto (bf16 on GPU, fp32 on CPU), float32, bfloat16.",
     "instruction": LLM_HELP["instruction"],
     "task_map": LLM_HELP["task_map"],
+    "edits": "Edits file (TOML, `sam3d review` writes one) of per-episode corrections: rejections, subtasks, "
+    "boundaries, targets; re-annotates only the episodes whose edits changed (docs/review.md).",
     "llm": LLM_HELP["backend"],
     "llm_vision": LLM_HELP["vision"],
     "llm_model": LLM_HELP["model"],
     "llm_url": LLM_HELP["url"],
     "llm_model_path": LLM_HELP["model_path"],
     "llm_fallback": LLM_HELP["fallback"],
-    "edits": "Edits file (TOML, `sam3d review` writes one) of per-episode corrections: rejections, subtasks, "
-    "boundaries, targets; re-annotates only the episodes whose edits changed (docs/review.md).",
     "max_subtasks": "More subtasks than this for one instruction is an error (rules) or an invalid answer (LLM).",
+    "grounding": "models: the detector and SAM2; oracle: the simulator's true masks written beside the "
+    "episodes (DATASET/sim_truth/, `sam3d eval annotate`), to check the scoring.",
     "detector": "Grounding DINO hub id or local folder (default: the preset's).",
     "segmenter": "SAM2.1 hub id or local folder (default: the preset's).",
     "box_threshold": "Grounding DINO box score threshold.",
@@ -113,7 +121,7 @@ def annotate_cmd(**options) -> None:
             options,
             episodes=EpisodeRange.parse(episodes) if episodes else EpisodeRange(),
             shard=Shard.parse(options["shard"]),
-            cameras=tuple(cameras) if cameras else None,
+            cameras=tuple(k.strip() for c in cameras for k in c.split(",") if k.strip()) if cameras else None,
         )
     raise typer.Exit(main(cfg))
 

@@ -21,6 +21,9 @@ class _Model(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
+DEFAULT_STATE_KEY, DEFAULT_ACTION_KEY = "observation.state", "action"
+
+
 class SourceRef(_Model):
     """The dataset the store annotates."""
 
@@ -36,6 +39,26 @@ class SourceRef(_Model):
         description="Where train/ finds the LeRobot v3 dataset: 'dataset' (inside the store, for a "
         "converted bag/MCAP/CALVIN source) or the source's own root."
     )
+    state_key: str = Field(
+        DEFAULT_STATE_KEY,
+        description="The dataset feature that is the robot state (pi0's observation.state).",
+    )
+    action_key: str = Field(DEFAULT_ACTION_KEY, description="The dataset feature that is the action.")
+    absent_episodes: list[int] = Field(
+        default_factory=list,
+        description="Episodes of the source absent from its local copy (files missing) when annotated.",
+    )
+
+    @model_serializer(mode="wrap")
+    def _legacy_form(self, handler):
+        # A source with the default keys and nothing absent is written exactly as before these fields.
+        d = handler(self)
+        for key, default in (("state_key", DEFAULT_STATE_KEY), ("action_key", DEFAULT_ACTION_KEY)):
+            if d.get(key) == default:
+                d.pop(key, None)
+        if not self.absent_episodes:
+            d.pop("absent_episodes", None)
+        return d
 
     @model_validator(mode="after")
     def _has_location(self) -> SourceRef:
@@ -171,29 +194,6 @@ class StepRecord(_Model):
         return self
 
 
-class Manifest(_Model):
-    format_version: str = FORMAT_VERSION
-    package_version: str
-    created: datetime = Field(default_factory=lambda: datetime.now(UTC))
-    source: SourceRef
-    fps: float = Field(gt=0)
-    episodes: list[int] = Field(description="Episode indices this store is planned to hold (sorted, unique).")
-    cameras: list[str] = Field(description="Camera feature keys in the student's order.")
-    student_grid: StudentGrid = StudentGrid()
-    teacher: TeacherSpec
-    token_mask: TokenMaskRule = TokenMaskRule()
-    token_pack: TokenPackSpec = TokenPackSpec()
-    steps: list[StepRecord] = Field(default_factory=list)
-
-    @model_validator(mode="before")
-    @classmethod
-    def _legacy_rule(cls, data: Any) -> Any:
-        # A manifest read from JSON whose token-mask rule has no `fallback` key predates the fallback (or
-        # was made with it off): it had none. Rules built in code get the new default.
-        rule = data.get("token_mask") if isinstance(data, dict) else None
-        if isinstance(rule, dict) and "fallback" not in rule:
-            data = dict(data, token_mask=dict(rule, fallback="none"))
-        return data
 class EditsRecord(_Model):
     """The edits file a store's supervision was corrected with (`sam3d annotate --edits`)."""
 
@@ -209,6 +209,41 @@ class EditsRecord(_Model):
     )
 
 
+class Manifest(_Model):
+    format_version: str = FORMAT_VERSION
+    package_version: str
+    created: datetime = Field(default_factory=lambda: datetime.now(UTC))
+    source: SourceRef
+    fps: float = Field(gt=0)
+    episodes: list[int] = Field(description="Episode indices this store is planned to hold (sorted, unique).")
+    cameras: list[str] = Field(
+        description="Camera feature keys of the dataset (any key), in the student's order: the dataset's "
+        "feature order, which is the order lerobot gives pi0's image inputs (config.image_features)."
+    )
+    student_grid: StudentGrid = StudentGrid()
+    teacher: TeacherSpec
+    token_mask: TokenMaskRule = TokenMaskRule()
+    token_pack: TokenPackSpec = TokenPackSpec()
+    steps: list[StepRecord] = Field(default_factory=list)
+    edits: EditsRecord | None = Field(None, description="The review edits applied, if any.")
+
+    @model_serializer(mode="wrap")
+    def _no_edits_key(self, handler):
+        # A store without edits is written exactly as before the field existed.
+        d = handler(self)
+        if self.edits is None:
+            d.pop("edits", None)
+        return d
+
+    @model_validator(mode="before")
+    @classmethod
+    def _legacy_rule(cls, data: Any) -> Any:
+        # A manifest read from JSON whose token-mask rule has no `fallback` key predates the fallback (or
+        # was made with it off): it had none. Rules built in code get the new default.
+        rule = data.get("token_mask") if isinstance(data, dict) else None
+        if isinstance(rule, dict) and "fallback" not in rule:
+            data = dict(data, token_mask=dict(rule, fallback="none"))
+        return data
 
     @field_validator("format_version")
     @classmethod
@@ -225,23 +260,14 @@ class EditsRecord(_Model):
 
     @field_validator("cameras")
     @classmethod
-    edits: EditsRecord | None = Field(None, description="The review edits applied, if any.")
-
-    @model_serializer(mode="wrap")
-    def _no_edits_key(self, handler):
-        # A store without edits is written exactly as before the field existed.
-        d = handler(self)
-        if self.edits is None:
-            d.pop("edits", None)
-        return d
     def _camera_keys(cls, v: list[str]) -> list[str]:
         if not v:
             raise ValueError("a store needs at least one camera")
         if len(set(v)) != len(v):
             raise ValueError(f"duplicate camera keys: {v}")
-        bad = [c for c in v if not c.startswith("observation.images.")]
+        bad = [c for c in v if not c or c.strip() != c]
         if bad:
-            raise ValueError(f"camera keys must be LeRobot image features 'observation.images.*': {bad}")
+            raise ValueError(f"camera keys must be dataset feature keys: {bad}")
         return v
 
     def to_json(self) -> str:

@@ -63,19 +63,26 @@ def open_source(
     *,
     skip_bad_episodes: bool = False,
     video_backend: str = "pyav",
+    camera_keys=None,
+    state_key: str | None = None,
+    action_key: str | None = None,
 ) -> Source:
     """Open `path` as a `Source`. Bags and MCAP need a mapping (a `Mapping` or a TOML path; write one with
-    `sam3d ingest inspect FILE --mapping-out M.toml`); LeRobot and CALVIN inputs ignore it."""
+        `sam3d ingest inspect FILE --mapping-out M.toml`); LeRobot and CALVIN inputs ignore it. `camera_keys`,
+    `state_key` and `action_key` override a LeRobot dataset's feature choice (`lerobot_features`)."""
+    keys = {"camera_keys": camera_keys, "state_key": state_key, "action_key": action_key}
     kind = detect_format(path)
     if kind == "lerobot":
         from sam3d.annotate.ingest.lerobot import LeRobotSource
 
-        return LeRobotSource(Path(path), video_backend=video_backend, skip_bad_episodes=skip_bad_episodes)
+        return LeRobotSource(
+            Path(path), video_backend=video_backend, skip_bad_episodes=skip_bad_episodes, **keys
+        )
     if kind == "lerobot-hub":
         from sam3d.annotate.ingest.lerobot import LeRobotSource
 
         return LeRobotSource(
-            repo_id=str(path), video_backend=video_backend, skip_bad_episodes=skip_bad_episodes
+            repo_id=str(path), video_backend=video_backend, skip_bad_episodes=skip_bad_episodes, **keys
         )
     if kind == "calvin":
         from sam3d.annotate.ingest.calvin import CalvinSource

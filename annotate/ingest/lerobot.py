@@ -2,49 +2,41 @@
 root, or a hub repo id that lerobot resolves), decoding videos with lerobot's decoder (`pyav` unless
 asked otherwise: torchcodec needs a system FFmpeg).
 
-Cameras come from `meta/info.json` (video and image features), instructions from `meta/tasks.parquet`
+Cameras, state and action come from `meta/info.json`'s features by what they are (`lerobot_features`), a
+local folder is checked and read offline (`lerobot_local`), instructions from `meta/tasks.parquet`
 (the task of each episode's first frame), spans from task changes within an episode and from lerobot
 0.6's `language_persistent` subtask rows when the dataset has them.
 """
 
 from __future__ import annotations
 
-import json
+import contextlib
 from collections.abc import Iterator, Sequence
 from functools import partial
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
 from sam3d.annotate.ingest.base import Episode, IngestError, SkippedEpisode, Span, check_finite
+from sam3d.annotate.ingest.lerobot_features import choose_features, feature_names
+from sam3d.annotate.ingest.lerobot_local import (
+    absent_episodes,
+    absent_note,
+    check_folder,
+    offline,
+    v2_message,
+)
 
-CONVERTER = "lerobot.scripts.convert_dataset_v21_to_v30"
 DECODE_CHUNK = 32  # frames per call of lerobot's decoder: bounds memory, and each call seeks once
-STATE_KEYS = ("observation.state", "state")
-ACTION_KEYS = ("action", "actions")
-
-
-def dataset_version(root: Path) -> str:
-    info = root / "meta" / "info.json"
-    try:
-        return str(json.loads(info.read_text()).get("codebase_version", ""))
-    except (OSError, json.JSONDecodeError) as err:
-        raise IngestError(f"cannot read meta/info.json ({err})", file=info) from None
-
-
-def v2_message(root_or_repo: str, version: str, local: bool) -> str:
-    root_arg = f" --root={root_or_repo} --push-to-hub=false" if local else ""
-    repo = "local/dataset" if local else root_or_repo
-    return (
-        f"this is a LeRobot {version} dataset; only v3.0 is read. Convert it with lerobot's converter: "
-        f"python -m {CONVERTER} --repo-id={repo}{root_arg}"
-    )
 
 
 class LeRobotSource:
-    """A LeRobot v3 dataset. `root` is a local dataset folder; `repo_id` alone resolves through lerobot
-    (its local cache, then the hub)."""
+    """A LeRobot v3 dataset. `root` is a local dataset folder (read offline: never a hub call); `repo_id`
+    alone resolves through lerobot (its local cache, then the hub).
+
+    Cameras, state and action are found by what they are (`lerobot_features.choose_features`; the keys
+    override). A partial local copy reads its present episodes: `absent` lists the others with their
+    missing file, and asking for one of them (`episodes`) is an IngestError naming the file."""
 
     def __init__(
         self,
@@ -55,6 +47,7 @@ class LeRobotSource:
         tolerance_s: float = 1e-4,
         episodes: Sequence[int] | None = None,
         skip_bad_episodes: bool = False,
+        camera_keys: Sequence[str] | None = None,
         state_key: str | None = None,
         action_key: str | None = None,
     ):
@@ -68,67 +61,60 @@ class LeRobotSource:
         self.skip_bad_episodes = skip_bad_episodes
         self.skipped: list[SkippedEpisode] = []
         self._requested = None if episodes is None else [int(e) for e in episodes]
-        self._missing: dict[int, str] = {}
-        if self.root is not None:
-            self._check_local()
-        self.dataset = self._open()
-        feats = self.dataset.meta.features
-        self.state_key = state_key or next((k for k in STATE_KEYS if k in feats), None)
-        self.action_key = action_key or next((k for k in ACTION_KEYS if k in feats), None)
-        for role, key in (("state", self.state_key), ("action", self.action_key)):
-            if key is None or key not in feats:
-                raise IngestError(
-                    f"no {role} feature (looked for {key or ' / '.join(STATE_KEYS if role == 'state' else ACTION_KEYS)}); "
-                    f"features: {sorted(feats)}",
-                    file=self.origin,
-                )
-        self.camera_keys = tuple(self.dataset.meta.camera_keys)
+        self.absent: dict[int, str] = {}  # episode -> its missing file (a partial local copy)
+        with offline() if self.root is not None else contextlib.nullcontext():
+            if self.root is not None:
+                self._check_local()
+            self.dataset = self._open()
+        self.choice = choose_features(
+            self.dataset.meta.features,
+            camera_keys=camera_keys,
+            state_key=state_key,
+            action_key=action_key,
+            file=self.origin,
+        )
+        self.camera_keys = self.choice.cameras
+        self.state_key, self.action_key = self.choice.state, self.choice.action
         self.fps = float(self.dataset.meta.fps)
 
     # -- opening
 
     def _check_local(self) -> None:
-        root = self.root
-        if not (root / "meta" / "info.json").exists():
-            raise IngestError("not a LeRobot dataset (no meta/info.json)", file=root)
-        version = dataset_version(root)
-        if version.startswith("v2") or version.startswith("v1"):
-            raise IngestError(v2_message(str(root), version, local=True), file=root)
-        if not version.startswith("v3"):
-            raise IngestError(f"unknown LeRobot codebase_version {version!r}; only v3.0 is read", file=root)
-        # Files lerobot would fetch from the hub when missing locally: find them first, so that an
-        # incomplete copy gets a clear error (or, with skip_bad_episodes, loses only those episodes).
         from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
 
-        meta = LeRobotDatasetMetadata(self.repo_id, root=root)
-        wanted = self._requested if self._requested is not None else range(meta.total_episodes)
-        for ep in wanted:
+        root = self.root
+        check_folder(root)
+        try:
+            meta = LeRobotDatasetMetadata(self.repo_id, root=root)
+        except Exception as err:  # a metadata file present but unreadable
+            raise IngestError(
+                f"lerobot cannot read the dataset's metadata ({type(err).__name__}: {_first_line(err)})",
+                file=root / "meta",
+            ) from None
+        self.absent = absent_episodes(meta, root)
+        for ep in self._requested or ():
             if ep < 0 or ep >= meta.total_episodes:
                 raise IngestError(
                     f"episode {ep} out of range (the dataset has {meta.total_episodes})", file=root
                 )
-            for key in meta.video_keys:
-                path = root / meta.get_video_file_path(ep, key)
-                if not path.exists():
-                    self._missing[ep] = f"video file missing: {path} (camera {key})"
-                    break
-        if self._missing and not self.skip_bad_episodes:
-            ep, why = next(iter(self._missing.items()))
+            if ep in self.absent:
+                raise IngestError(
+                    f"episode {ep} is absent from this local copy: {self.absent[ep]} ({len(self.absent)} "
+                    f"episode(s) absent: {short_list(self.absent)}; `sam3d ingest inspect {root}` lists them)",
+                    file=root,
+                    episode=ep,
+                )
+        if len(self.absent) == meta.total_episodes:
             raise IngestError(
-                f"incomplete local copy: {why}; {len(self._missing)} episode(s) affected",
-                file=root,
-                episode=ep,
+                f"no episode of the local copy is complete: {absent_note(self.absent)}", file=root
             )
 
     def _open(self):
         from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
         episodes = self._requested
-        if self._missing:
-            base = episodes if episodes is not None else range(self._total_episodes())
-            episodes = [e for e in base if e not in self._missing]
-            if not episodes:
-                raise IngestError("no episode of the dataset is complete", file=self.origin)
+        if self.absent and episodes is None:
+            episodes = [e for e in range(self._total_episodes()) if e not in self.absent]
         try:
             return LeRobotDataset(
                 self.repo_id, root=self.root, episodes=episodes, video_backend=self.video_backend
@@ -138,16 +124,18 @@ class LeRobotSource:
         except Exception as err:
             name = type(err).__name__
             if name == "BackwardCompatibilityError":
-                raise IngestError(v2_message(self.repo_id, "v2.x", local=False), file=self.origin) from None
+                raise IngestError(v2_message(self.repo_id, "v2.x"), file=self.origin) from None
             if self.root is None:
                 raise IngestError(
                     f"cannot load {self.repo_id!r} from the Hugging Face hub or lerobot's cache ({name}: "
-                    f"{str(err).strip().splitlines()[0] if str(err).strip() else ''}). Offline or unreachable? "
+                    f"{_first_line(err)}). Offline or unreachable? "
                     f"Download it where there is network (hf download {self.repo_id} --repo-type dataset "
                     f"--local-dir DIR) and pass the local folder DIR instead of the repo id.",
                     file=self.repo_id,
                 ) from None
-            raise IngestError(f"lerobot cannot open the dataset ({name}: {err})", file=self.root) from None
+            raise IngestError(
+                f"lerobot cannot open the dataset ({name}: {_first_line(err)})", file=self.root
+            ) from None
 
     def _total_episodes(self) -> int:
         from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
@@ -157,10 +145,7 @@ class LeRobotSource:
     # -- episodes
 
     def episodes(self) -> Iterator[Episode]:
-        self.skipped = [
-            SkippedEpisode(ep, f"[file {self.origin}, episode {ep}] {why}", self.origin)
-            for ep, why in self._missing.items()
-        ]
+        self.skipped = []
         ds = self.dataset
         hf = ds.hf_dataset
         table = (
@@ -215,8 +200,8 @@ class LeRobotSource:
             timestamps=ts - ts[0],
             read_frames=reader,
             spans=tuple(spans),
-            state_names=_names(names),
-            action_names=_names(anames),
+            state_names=feature_names(names),
+            action_names=feature_names(anames),
             origin=self.origin,
             info={
                 "dataset_from_index": int(ep_meta["dataset_from_index"]),
@@ -232,10 +217,9 @@ def _matrix(column) -> np.ndarray:
     return np.asarray(flat, np.float32).reshape(n, -1) if n else np.zeros((0, 0), np.float32)
 
 
-def _names(names: Any) -> tuple[str, ...] | None:
-    if isinstance(names, dict):  # {"motors": [...]} in some datasets
-        names = next(iter(names.values()), None)
-    return tuple(str(n) for n in names) if isinstance(names, list) else None
+def _first_line(err: BaseException) -> str:
+    text = str(err).strip()
+    return text.splitlines()[0] if text else ""
 
 
 def _task_spans(task_idx: np.ndarray, task_names: dict[int, str]) -> list[Span]:

@@ -29,6 +29,7 @@ TeacherInputs = Literal["image", "image+mask"]  # the RGB branch, or also SAM 3D
 TeacherPreset = Literal["sam3d", "dinov2-full"]  # named target settings (annotate.teacher.TARGET_PRESETS)
 TokenFallback = Literal["best-covered", "none"]  # a mask too small for any cell by tau: best cells, or none
 TokenDtype = Literal["float16", "float32", "int8"]
+Grounding = Literal["models", "oracle"]  # detector + SAM2, or the simulator's true masks (annotate.grounding.oracle)
 
 
 class ConfigError(UserError, ValueError):
@@ -59,6 +60,8 @@ class AnnotateConfig:
     device: str = "auto"
     dtype: str = "auto"
     cameras: tuple[str, ...] | None = None  # default: every camera of the dataset, in its order
+    state_key: str | None = None  # default: found by what it is (ingest.lerobot_features)
+    action_key: str | None = None
     progress: bool = True
     # subtasks: SubtasksConfig's backend, url, model, model_path and fallback
     llm: Backend = SubtasksConfig.backend
@@ -71,9 +74,10 @@ class AnnotateConfig:
     # instruction overrides (recorded in the subtasks step's config)
     instruction: str | None = SubtasksConfig.override_instruction  # every episode's instruction
     task_map: Path | None = SubtasksConfig.task_map  # TOML: task string -> instruction or subtasks
-    # grounding
-    detector: str | None = None  # hub id or folder; None: the preset's
     edits: Path | None = None  # a reviewer's edits file (annotate.review.edits): per-episode corrections
+    # grounding
+    grounding: Grounding = "models"
+    detector: str | None = None  # hub id or folder; None: the preset's
     segmenter: str | None = None
     box_threshold: float = GroundingConfig.box_threshold
     text_threshold: float = GroundingConfig.text_threshold

@@ -42,6 +42,8 @@ class DatasetView:
     episodes: dict[int, EpisodeInfo]
     shapes: dict[str, tuple[int, int, int]]  # camera -> (H, W, 3)
     reader: Any = field(default=None, repr=False, compare=False)  # the open LeRobotSource (reused to read)
+    absent: dict[int, str] = field(default_factory=dict)  # a partial local copy: episode -> missing file
+    features: Any = None  # the LeRobotSource's FeatureChoice (cameras, state, action and why)
 
     def episodes_of(self, todo: list[int]):
         """The `todo` episodes, in order, from the already open source (frames not decoded)."""
@@ -151,14 +153,22 @@ def ensure_lerobot(
 
 
 def open_view(
-    root: Path | None, repo_id: str | None, ref_kind: str, dataset_root: str, path: str
+    root: Path | None,
+    repo_id: str | None,
+    ref_kind: str,
+    dataset_root: str,
+    path: str,
+    *,
+    state_key: str | None = None,
+    action_key: str | None = None,
 ) -> DatasetView:
-    """Read the LeRobot metadata of the dataset to annotate."""
+    """Read the LeRobot metadata of the dataset to annotate (its cameras, state and action found by what
+    they are unless the keys are given; a partial local copy's absent episodes listed)."""
     from sam3d.annotate.ingest.base import IngestError
     from sam3d.annotate.ingest.lerobot import LeRobotSource
 
     # LeRobotSource validates the folder (version, missing files, hub access) with ingest's messages.
-    src = LeRobotSource(root, repo_id=repo_id, episodes=None)
+    src = LeRobotSource(root, repo_id=repo_id, episodes=None, state_key=state_key, action_key=action_key)
     meta = src.dataset.meta
     root = Path(src.dataset.root)
     tasks = {int(row.task_index): str(name) for name, row in meta.tasks.iterrows()}
@@ -174,7 +184,7 @@ def open_view(
         )
     if not episodes:
         raise IngestError("the dataset has no episodes", file=root)
-    shapes = {cam: tuple(int(x) for x in meta.features[cam]["shape"]) for cam in meta.camera_keys}
+    shapes = {cam: tuple(int(x) for x in meta.features[cam]["shape"]) for cam in src.camera_keys}
     fp = fingerprint_lerobot(root)
     ref = SourceRef(
         kind=ref_kind,
@@ -183,5 +193,36 @@ def open_view(
         revision=getattr(meta, "revision", None),
         fingerprint=fp,
         dataset_root=str(root) if repo_id else dataset_root,
+        state_key=src.state_key,
+        action_key=src.action_key,
+        absent_episodes=sorted(src.absent),
     )
-    return DatasetView(root, repo_id, ref, float(meta.fps), tuple(meta.camera_keys), episodes, shapes, src)
+    return DatasetView(
+        root, repo_id, ref, float(meta.fps), src.camera_keys, episodes, shapes, src, src.absent, src.choice
+    )
+
+
+def select_present(episodes, view: DatasetView, origin: str, echo) -> list[int]:
+    """The `--episodes` selection among the episodes a partial local copy has. An open range (the default,
+    `START:`) takes the present ones and says which are absent in one note; a bounded range or index that
+    names an absent episode is bad input naming its missing file (never silently skipped)."""
+    from sam3d.annotate.ingest.base import IngestError
+    from sam3d.annotate.ingest.lerobot_local import absent_note
+
+    chosen = episodes.select(sorted(view.episodes), origin)
+    hit = [e for e in chosen if e in view.absent]
+    if hit and episodes.stop is not None:
+        raise IngestError(
+            f"episode {hit[0]} is absent from this local copy: {view.absent[hit[0]]}"
+            + (f" ({len(hit)} selected episode(s) absent)" if len(hit) > 1 else ""),
+            file=view.root,
+            episode=hit[0],
+        )
+    present = [e for e in chosen if e not in view.absent]
+    if view.absent:
+        echo(f"note: {absent_note(view.absent)}")
+    if not present:
+        raise IngestError(
+            f"--episodes {episodes}: every selected episode is absent from this copy", file=view.root
+        )
+    return present

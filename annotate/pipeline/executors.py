@@ -104,6 +104,7 @@ class RayEpisodeActor:
 
         cfg, paths, root, fingerprint, cameras, grid = pickle.loads(config_blob)
         self.root = Path(root)
+        self.keys = {"state_key": cfg.state_key, "action_key": cfg.action_key}
         steps = build_steps(cfg, paths, grid)
         self.annotator = EpisodeAnnotator(steps, StepCache(cfg.step_cache_dir), fingerprint, tuple(cameras))
         self._iter: Iterator[Any] | None = None
@@ -115,7 +116,7 @@ class RayEpisodeActor:
         from sam3d.annotate.ingest.lerobot import LeRobotSource
 
         if self._iter is None or e <= self._last:
-            self._iter = LeRobotSource(self.root).episodes()
+            self._iter = LeRobotSource(self.root, **self.keys).episodes()
         for ep in self._iter:
             self._last = ep.episode_index
             if ep.episode_index == e:
