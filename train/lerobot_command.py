@@ -94,6 +94,7 @@ def lerobot_command(cfg: TrainConfig) -> tuple[list[str], list[str]]:
         f"--dataset.repo_id={manifest.source.repo_id or 'local/dataset'}",
         f"--dataset.root={dataset_root(store, manifest).resolve()}",
         "--dataset.video_backend=pyav",
+        *_episodes_option(store, ds_meta),
         *(f"--policy.{k}={_value(v)}" for k, v in policy.items()),
         f"--output_dir={Path(cfg.out).resolve()}",
         f"--steps={cfg.steps}",
@@ -118,6 +119,17 @@ def lerobot_command(cfg: TrainConfig) -> tuple[list[str], list[str]]:
     if cfg.allow_incomplete:
         notes.append("lerobot-train trains on complete stores only (no --allow-incomplete)")
     return args, notes
+
+
+def _episodes_option(store: Path, ds_meta) -> list[str]:
+    """`--dataset.episodes=[...]` when the journal marks episodes rejected (`sam3d annotate --edits`):
+    lerobot-train then samples the others only."""
+    from sam3d.schemas.store import read_journal, rejected_episodes
+    from sam3d.train.store_checks import training_episodes
+
+    if not rejected_episodes(read_journal(store)[0]):
+        return []
+    return [f"--dataset.episodes={_value(training_episodes(store, ds_meta, hint='')[0])}"]
 
 
 def format_command(args: list[str]) -> str:

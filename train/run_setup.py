@@ -18,8 +18,10 @@ import torch
 
 from sam3d.errors import UserError
 from sam3d.schemas.manifest import Manifest
+from sam3d.schemas.store import read_journal, rejected_episodes
 from sam3d.train import checkpoint as ckpt_io
 from sam3d.train.join import CheckedStoreReader, TargetJoin
+from sam3d.train.keys import key_map, renamed
 from sam3d.train.policy.configuration_pi0_align import PI0AlignConfig
 from sam3d.train.policy.modeling_pi0_align import (
     BASE_INIT_MAY_MISS,
@@ -128,8 +130,10 @@ def build_policy_config(cfg: TrainConfig, manifest, ds_meta, run_dir: Path) -> P
     from lerobot.utils.constants import ACTION, OBS_STATE
     from lerobot.utils.feature_utils import dataset_to_policy_features
 
-    feats = dataset_to_policy_features(ds_meta.features)
-    inputs = {k: feats[k] for k in policy_cameras(manifest, ds_meta) if k in feats}
+    # Dataset keys as pi0 takes them (train/keys.py); the cameras in lerobot's order for this dataset.
+    keys = key_map(manifest, ds_meta.camera_keys)
+    feats = dataset_to_policy_features(renamed(ds_meta.features, keys))
+    inputs = {keys.get(k, k): feats[keys.get(k, k)] for k in policy_cameras(manifest, ds_meta)}
     inputs[OBS_STATE] = feats[OBS_STATE]
     p = cfg.policy
     # The tiny preset's local tokenizer is written into the run folder once the store has been checked.
@@ -161,7 +165,7 @@ def build_policy_config(cfg: TrainConfig, manifest, ds_meta, run_dir: Path) -> P
         align_reduction=p.align_reduction,
         teacher_dim=p.teacher_dim,
         projector_hidden_dim=p.projector_hidden_dim,
-        align_cameras=list(manifest.cameras),
+        align_cameras=[keys.get(c, c) for c in manifest.cameras],
         tokenizer_name=tokenizer,
         tiny=p.tiny,
     )
@@ -235,7 +239,8 @@ def make_policy(cfg: TrainConfig, inputs: Inputs, accelerator):
     policy_cfg.device = accelerator.device.type
     # What can fail for want of a file (the tokenizer, the base weights) fails before the model is built.
     try:
-        preprocessor, postprocessor = make_pi0_align_pre_post_processors(policy_cfg, inputs.ds_meta.stats)
+        stats = renamed(inputs.ds_meta.stats, key_map(inputs.manifest, inputs.ds_meta.camera_keys))
+        preprocessor, postprocessor = make_pi0_align_pre_post_processors(policy_cfg, stats)
     except OSError as e:
         raise SetupError(
             f"tokenizer {policy_cfg.tokenizer_name!r} cannot be loaded ({e}); download it first "
@@ -261,14 +266,16 @@ def make_data(cfg: TrainConfig, inputs: Inputs, accelerator, per_process: int):
 
     ds_meta, store = inputs.ds_meta, inputs.store
     fps = ds_meta.fps
+    action_key = inputs.manifest.source.action_key
     dataset = LeRobotDataset(
         ds_meta.repo_id,
         root=dataset_root(store.root, store.manifest),
         video_backend="pyav",
-        delta_timestamps={"action": [i / fps for i in inputs.policy_cfg.action_delta_indices]},
+        delta_timestamps={action_key: [i / fps for i in inputs.policy_cfg.action_delta_indices]},
         image_transforms=color_jitter() if cfg.color_jitter else None,
-        # Episodes without targets are not sampled at all (never trained on the action loss alone).
-        episodes=inputs.episodes if inputs.left_out else None,
+        # Episodes without targets, or rejected, are not sampled at all (never trained on the action loss
+        # alone).
+        episodes=inputs.episodes if len(inputs.episodes) < ds_meta.total_episodes else None,
     )
     sampler = EpochSampler(len(dataset), cfg.seed, accelerator.process_index, accelerator.num_processes)
     loader = torch.utils.data.DataLoader(
@@ -276,7 +283,9 @@ def make_data(cfg: TrainConfig, inputs: Inputs, accelerator, per_process: int):
         batch_size=per_process,
         sampler=sampler,
         drop_last=True,
-        collate_fn=TargetJoin(store, ds_meta.has_language_columns),
+        collate_fn=TargetJoin(
+            store, ds_meta.has_language_columns, rename=key_map(inputs.manifest, ds_meta.camera_keys)
+        ),
         num_workers=cfg.num_workers,
         persistent_workers=cfg.num_workers > 0,
         pin_memory=accelerator.device.type == "cuda",
@@ -303,6 +312,9 @@ def resolved_config(cfg: TrainConfig, accelerator, inputs: Inputs, frames_sample
             "root": str(Path(store.root).resolve()),
             "format_version": m.format_version,
             "cameras": list(m.cameras),
+            # pi0's image inputs in order (lerobot's order for this dataset), as the batch names them.
+            "camera_order": list(inputs.policy_cfg.camera_keys),
+            "key_map": key_map(m, inputs.ds_meta.camera_keys),
             "teacher": m.teacher.name,
             "teacher_dim": m.teacher.dim,
             "frames_with_targets": len(store),
@@ -310,6 +322,8 @@ def resolved_config(cfg: TrainConfig, accelerator, inputs: Inputs, frames_sample
             "verify": inputs.verified.to_dict(),
             "episodes": inputs.episodes,  # the dataset episodes trained on
             "episodes_left_out": inputs.left_out,  # without targets, not sampled (--allow-incomplete)
+            # marked rejected in the journal by `sam3d annotate --edits`: not sampled
+            "episodes_rejected": rejected_episodes(read_journal(store.root)[0]),
             "frames_sampled": frames_sampled,
         },
     }

@@ -23,9 +23,17 @@ from pathlib import Path
 from sam3d import console
 from sam3d.errors import UserError
 from sam3d.schemas.manifest import Manifest
-from sam3d.schemas.store import StoreError, StoreReader, done_episodes, read_journal, read_manifest
+from sam3d.schemas.store import (
+    StoreError,
+    StoreReader,
+    done_episodes,
+    read_journal,
+    read_manifest,
+    rejected_episodes,
+)
 from sam3d.schemas.version import IncompatibleStoreError
 from sam3d.train.join import CheckedStoreReader
+from sam3d.train.keys import key_map
 from sam3d.train.policy.configuration_pi0_align import PI0AlignConfig
 
 SIGLIP_PATCH = 14
@@ -137,12 +145,17 @@ def training_episodes(
 ) -> tuple[list[int], list[int]]:
     """-> (dataset episodes the store has finished: the ones to train on, the others). Episodes without
     targets are refused (`StoreIncompleteError`, naming them) unless `allow_incomplete`; then they are left
-    out of sampling, never trained without targets. Read from the journal: no hashing."""
+    out of sampling, never trained without targets. Episodes the journal marks rejected (an edits file's,
+    applied by `sam3d annotate --edits`) are in neither list: never trained on. Read from the journal: no
+    hashing."""
     root = Path(root)
-    done = set(done_episodes(read_journal(root)[0]))
+    entries = read_journal(root)[0]
+    done, rejected = set(done_episodes(entries)), set(rejected_episodes(entries))
     episodes = [int(e) for e in ds_meta.episodes["episode_index"]]
     missing = [e for e in episodes if e not in done]
-    finished = [e for e in episodes if e in done]
+    finished = [e for e in episodes if e in done and e not in rejected]
+    if not finished and not missing:
+        raise StoreIncompleteError(f"{root}: every finished episode is rejected (the edits file's marks)")
     if missing and (not allow_incomplete or not finished):
         head = ", ".join(map(str, missing[:20])) + (" ..." if len(missing) > 20 else "")
         how = (
@@ -196,10 +209,13 @@ def dataset_meta_of(store_root: str | Path, manifest: Manifest):
 
 
 def policy_cameras(manifest: Manifest, ds_meta) -> list[str]:
-    """A fresh policy's camera order: the store's cameras in its (student) order, then any other dataset
-    camera (fed to pi0, with no targets)."""
-    rest = [k for k in ds_meta.camera_keys if k not in manifest.cameras]
-    return list(manifest.cameras) + rest
+    """A fresh policy's camera order (dataset keys): every dataset camera in the dataset's order, the order
+    lerobot's `make_policy` gives pi0's image inputs, when the store's cameras follow it (a store written
+    by this version always does); else the store's cameras in its order, then the others (no targets)."""
+    cams = list(ds_meta.camera_keys)
+    if [c for c in cams if c in manifest.cameras] == list(manifest.cameras):
+        return cams
+    return list(manifest.cameras) + [k for k in cams if k not in manifest.cameras]
 
 
 def store_differences(
@@ -227,14 +243,16 @@ def store_differences(
             f"teacher dimension: store D_T {manifest.teacher.dim} ({manifest.teacher.name}), policy "
             f"projector outputs {config.teacher_dim}"
         )
-    if list(manifest.cameras) != config.aligned_cameras:
-        diffs.append(f"cameras: store {list(manifest.cameras)}, policy aligns {config.aligned_cameras}")
-    order = [c for c in config.camera_keys if c in manifest.cameras]
-    if set(order) != set(manifest.cameras):
-        missing = [c for c in manifest.cameras if c not in config.camera_keys]
+    keys = key_map(manifest, ds_meta.camera_keys)
+    cams = [keys.get(c, c) for c in manifest.cameras]  # as the policy names them (train/keys.py)
+    if cams != config.aligned_cameras:
+        diffs.append(f"cameras: store {cams}, policy aligns {config.aligned_cameras}")
+    order = [c for c in config.camera_keys if c in cams]
+    if set(order) != set(cams):
+        missing = [c for c in cams if c not in config.camera_keys]
         diffs.append(f"cameras: store cameras {missing} are not policy inputs {config.camera_keys}")
-    elif order != list(manifest.cameras):
-        diffs.append(f"cameras: store order {list(manifest.cameras)}, policy order {order}")
+    elif order != cams:
+        diffs.append(f"cameras: store order {cams}, policy order {order}")
     absent = [c for c in manifest.cameras if c not in ds_meta.camera_keys]
     if absent:
         diffs.append(
