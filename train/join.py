@@ -31,9 +31,12 @@ class PackReadError(UserError, ValueError):
 class TargetJoin:
     """DataLoader collate: lerobot's batching, plus the batch's cached targets looked up by global `index`."""
 
-    def __init__(self, store: StoreReader | None, language_columns: bool = False):
+    def __init__(
+        self, store: StoreReader | None, language_columns: bool = False, rename: dict[str, str] | None = None
+    ):
         self.store = store
         self.language_columns = language_columns
+        self.rename = rename or {}  # dataset key -> pi0's (train/keys.py)
 
     def __call__(self, samples: list[dict]) -> dict:
         if self.language_columns:
@@ -42,6 +45,8 @@ class TargetJoin:
             batch = lerobot_collate_fn(samples)
         else:
             batch = torch.utils.data.default_collate(samples)
+        if self.rename:
+            batch = {self.rename.get(k, k): v for k, v in batch.items()}
         if self.store is not None:
             mask, tokens = self.targets(batch["index"].numpy())
             batch[ALIGN_MASK] = torch.from_numpy(mask)

@@ -136,6 +136,15 @@ def build_policy_config(cfg: TrainConfig, manifest, ds_meta, run_dir: Path) -> P
     inputs = {keys.get(k, k): feats[keys.get(k, k)] for k in policy_cameras(manifest, ds_meta)}
     inputs[OBS_STATE] = feats[OBS_STATE]
     p = cfg.policy
+    for what, ft, most in (
+        ("state", feats[OBS_STATE], p.max_state_dim),
+        ("action", feats[ACTION], p.max_action_dim),
+    ):
+        if ft.shape[0] > most:
+            raise SetupError(
+                f"the dataset's {what} has {ft.shape[0]} values; this preset's pi0 takes at most {most} "
+                f"(max_{what}_dim): use a preset with a larger one (pi0_libero: 32)"
+            )
     # The tiny preset's local tokenizer is written into the run folder once the store has been checked.
     tokenizer = (
         str((run_dir / "tokenizer").resolve()) if p.tokenizer_name == TINY_TOKENIZER else p.tokenizer_name
