@@ -30,6 +30,11 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
         "app",
         "Render masks, boxes, token grids and subtasks of a store; HTML report.",
     ),
+    "review": (
+        "sam3d.annotate.review.cli",
+        "app",
+        "Review and correct a store's supervision in a browser; writes an edits file.",
+    ),
     "train": (
         "sam3d.train.cli",
         "train_app",

@@ -105,6 +105,12 @@ class EditPlan:
         return out
 
 
+def changed(edits: Edits, old: EditsRecord | None) -> list[int]:
+    """Episodes whose supervision edits differ from the ones the store was made with (`old`)."""
+    before, now = (old.supervision if old is not None else {}), edits.supervision()
+    return sorted(e for e in set(before) | set(now) if before.get(e) != now.get(e))
+
+
 def plan_for_run(cfg, out: Path, view, selection: list[int], step) -> EditPlan:
     """`sam3d annotate --edits`'s plan: the run's episodes and the store's planned ones, what the store in
     `out` has done and the edits it was made with (none with --overwrite)."""
@@ -134,12 +140,11 @@ def plan_edits(path: Path, view, episodes: list[int], store: Path, step, done: s
     need = [e for e in need if edits.episodes[e].boundaries is not None or edits.episodes[e].targets]
     counts = {ep.episode_index: len(step.subtasks(ep).subtasks) for ep in view.episodes_of(need)}
     check_episodes(edits, lengths, counts, where)
-    before = old.supervision if old is not None else {}
-    now = edits.supervision()
-    rerun = {}
-    for e in sorted(set(before) | set(now)):
-        if e in done and before.get(e) != now.get(e):
-            rerun[e] = reasons(edits.episodes.get(e), _stored_subtasks(store, e))
+    rerun = {
+        e: reasons(edits.episodes.get(e), _stored_subtasks(store, e))
+        for e in changed(edits, old)
+        if e in done
+    }
     was_rejected = set(old.rejected if old is not None else [])
     marked = {e: "rejected" for e in edits.rejected if e not in was_rejected}
     marked |= {e: "no longer rejected" for e in was_rejected - set(edits.rejected)}
