@@ -13,7 +13,7 @@ import click
 import typer
 from typer.core import TyperGroup
 
-from sam3d import console
+from sam3d import console, library_output, shell
 
 # name -> (module, attribute, short help). The attribute is a typer.Typer app (a command group or a
 # single command) or a click command.
@@ -95,25 +95,36 @@ class LazyGroup(TyperGroup):
 
 
 def _add_quiet(cmd: click.Command) -> None:
-    """Give every leaf command `--quiet` (the console's quiet mode for the duration of the command): one
-    option written once, here, instead of in each command. A command with its own `quiet` option
-    (`sam3d verify`) keeps it, and it sets the console's quiet mode too."""
+    """Give every leaf command `--quiet` (the console's quiet mode for the duration of the command) and
+    `--debug`: options written once, here, instead of in each command. A command with its own `quiet`
+    option (`sam3d verify`) keeps it, and it sets the console's quiet mode too. An unexpected exception
+    in any command is one line naming the log file with its traceback, exit 1 (`shell.bug_exit`);
+    `--debug` lets it through with its traceback."""
     if hasattr(cmd, "commands"):  # a group (Typer's own click classes: not `click.Group`)
-        for sub in cmd.commands.values():
+        for sub_name, sub in cmd.commands.items():
+            sub._sam3d_path = f"{_command_path(cmd)} {sub_name}"
             _add_quiet(sub)
         return
     if cmd.callback is None or getattr(cmd.callback, "_sam3d_quiet", False):
         return
     own = any(p.name == "quiet" for p in cmd.params)
     if not own:
-        cmd.params.append(_quiet_option())
+        cmd.params.append(_flag_option("quiet", console.QUIET_HELP))
+    cmd.params.append(_flag_option("debug", DEBUG_HELP))
     callback = cmd.callback
+    name = _command_path(cmd)
 
     def quiet_callback(*args, **kwargs):
         quiet = kwargs["quiet"] if own else kwargs.pop("quiet", False)
+        debug = kwargs.pop("debug", False)
         console.set_quiet(quiet)
         try:
             return callback(*args, **kwargs)
+        except Exception as e:
+            # No traceback reaches a user: an unexpected error is one line and a log file (--debug: raise).
+            if debug or not library_output.is_bug(e):
+                raise
+            raise shell.bug_exit(e, name) from None
         finally:
             console.set_quiet(False)
 
@@ -122,14 +133,23 @@ def _add_quiet(cmd: click.Command) -> None:
     cmd.callback = quiet_callback
 
 
-def _quiet_option():
-    """A fresh `--quiet` flag, made by Typer (whose vendored click classes a command's options must be)."""
+DEBUG_HELP = "Show the traceback of an unexpected error (without it: one line and the log file holding it)."
+
+
+def _flag_option(name: str, help: str):
+    """A fresh `--NAME` flag, made by Typer (whose vendored click classes a command's options must be)."""
     probe = typer.Typer()
 
     @probe.command()
-    def _probe(quiet: bool = typer.Option(False, "--quiet", help=console.QUIET_HELP)) -> None: ...
+    def _probe(flag: bool = typer.Option(False, f"--{name}", help=help)) -> None: ...
 
-    return next(p for p in typer.main.get_command(probe).params if p.name == "quiet")
+    option = next(iter(typer.main.get_command(probe).params))
+    option.name = name
+    return option
+
+
+def _command_path(cmd: click.Command) -> str:
+    return getattr(cmd, "_sam3d_path", None) or cmd.name or "command"
 
 
 def _plain_help(cmd: click.Command) -> None:

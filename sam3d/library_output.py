@@ -139,12 +139,14 @@ def library_log(path: str | os.PathLike | None) -> Iterator[Path | None]:
     logging.captureWarnings(True)
     _Active.depth = 1
     keep = False
+    bug: BaseException | None = None
     try:
         with _quiet_libraries():
             yield target
         keep = True
     except BaseException as e:
         keep = _keeps_log(e)
+        bug = e if is_bug(e) else None
         raise
     finally:
         _Active.depth = 0
@@ -165,7 +167,52 @@ def library_log(path: str | os.PathLike | None) -> Iterator[Path | None]:
             log.seek(0)
             with open(target, "a", encoding="utf-8", errors="replace") as f:
                 f.write(log.read())
+        elif bug is not None:
+            # A bug keeps what the libraries said before it, in the crash log the error line names (the
+            # CLI core appends the traceback: sam3d.shell.bug_exit).
+            with contextlib.suppress(OSError):
+                path = crash_log_of(bug)
+                log.seek(0)
+                path.write_text("library output before the error:\n" + log.read(), encoding="utf-8")
         log.close()
+
+
+def is_bug(error: BaseException) -> bool:
+    """An unexpected exception: not a user error, an exit, click's own usage errors or an interrupt."""
+    from sam3d.errors import UserError
+
+    return (
+        isinstance(error, Exception)
+        and not isinstance(error, UserError)
+        and type(error).__name__
+        not in (
+            "Exit",
+            "Abort",
+            "UsageError",
+            "BadParameter",
+            "NoSuchOption",
+            "MissingParameter",
+            "BadOptionUsage",
+            "BadArgumentUsage",
+        )
+    )
+
+
+def crash_log_of(error: BaseException) -> Path:
+    """The log file of an unexpected exception (made once per exception): `logs/` under the cache root,
+    named by the time and the process."""
+    path = getattr(error, "_sam3d_crash_log", None)
+    if path is None:
+        import time
+
+        from sam3d.schemas.fileio import cache_root
+
+        folder = cache_root() / "logs"
+        folder.mkdir(parents=True, exist_ok=True)
+        path = folder / f"sam3d-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}.log"
+        with contextlib.suppress(AttributeError, TypeError):
+            error._sam3d_crash_log = path  # type: ignore[attr-defined]
+    return Path(path)
 
 
 def _std() -> tuple[tuple[int, IO[str]], tuple[int, IO[str]]]:

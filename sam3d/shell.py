@@ -14,6 +14,7 @@ import inspect
 import typing
 from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
+from pathlib import Path
 from typing import Annotated, Any
 
 import typer
@@ -31,6 +32,32 @@ def fail(message_or_error: str | BaseException, code: int | None = None) -> type
         code = exit_code_of(message_or_error) if isinstance(message_or_error, BaseException) else None
     console.error(str(message_or_error))
     return typer.Exit(EXIT_BAD_INPUT if code is None else code)
+
+
+def bug_exit(error: BaseException, command: str) -> typer.Exit:
+    """An unexpected exception as one line (what failed, where) naming the log file that holds its
+    traceback (and the library output before it); exit 1. `--debug` shows the traceback instead."""
+    import traceback
+
+    from sam3d import console
+    from sam3d.errors import EXIT_FAILED
+    from sam3d.library_output import crash_log_of
+
+    frames = traceback.extract_tb(error.__traceback__)
+    where = f" at {Path(frames[-1].filename).name}:{frames[-1].lineno} in {frames[-1].name}" if frames else ""
+    text = " ".join(str(error).split())
+    what = f"{type(error).__name__}: {text[:200]}" if text else type(error).__name__
+    trace = "".join(traceback.format_exception(error))
+    try:
+        path = crash_log_of(error)
+        with open(path, "a", encoding="utf-8") as f:
+            f.write(f"sam3d {command}: unexpected error\n{trace}")
+        logged = f"; the traceback is in {path}"
+    except OSError as e:  # no writable cache folder: the traceback goes to stderr after all
+        console.warn(trace)
+        logged = f" (no log written: {e})"
+    console.error(f"sam3d {command} failed unexpectedly: {what}{where}{logged} (--debug shows it)")
+    return typer.Exit(EXIT_FAILED)
 
 
 @contextmanager
