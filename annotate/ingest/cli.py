@@ -125,9 +125,11 @@ def _inspect_dataset(path: Path) -> dict:
     src = open_source(path)
     n = frames = 0
     last = None
+    present = []
     for ep in src.episodes():
         n += 1
         frames += ep.length
+        present.append(ep.episode_index)
         last = ep
     summary = {"path": str(path), "kind": type(src).__name__, "episodes": n, "frames": frames}
     if last is not None:
@@ -137,17 +139,44 @@ def _inspect_dataset(path: Path) -> dict:
             "state_dim": int(last.state.shape[1]),
             "action_dim": int(last.action.shape[1]),
         }
+    choice = getattr(src, "choice", None)
+    if choice is not None:  # a LeRobot dataset: what was chosen and why, what is present and absent
+        summary |= {
+            "features": choice.to_dict(),
+            "present_episodes": present,
+            "absent_episodes": {str(e): why for e, why in sorted(src.absent.items())},
+        }
     return summary
 
 
 def _dataset_line(s: dict) -> str:
     if not s["episodes"]:
         return f"{s['path']}: no episodes"
-    return (
+    head = (
         f"{s['path']}: {s['kind']}, {s['episodes']} episodes, {s['frames']} frames at {s['fps']:g} fps, cameras "
         f"{', '.join(s['cameras'])}, state {s['state_dim']}, action {s['action_dim']}; "
         "read directly, no mapping needed"
     )
+    if "features" not in s:
+        return head
+    from sam3d.annotate.ingest.lerobot_local import short_list
+
+    f, why = s["features"], s["features"]["why"]
+    lines = [
+        head,
+        f"  cameras: {', '.join(f['cameras'])} ({why['cameras']}; override with --camera-keys)",
+        f"  state:   {f['state']} [{s['state_dim']}] ({why['state']}; override with --state-key)",
+        f"  action:  {f['action']} [{s['action_dim']}] ({why['action']}; override with --action-key)",
+        f"  episodes present: {short_list(s['present_episodes'], 20)}",
+    ]
+    absent = s["absent_episodes"]
+    if absent:
+        first = next(iter(absent))
+        lines.append(
+            f"  episodes absent (files missing): {short_list([int(e) for e in absent], 20)}; e.g. episode "
+            f"{first}: {absent[first]}"
+        )
+    return "\n".join(lines)
 
 
 # Every option of `sam3d ingest convert`, in --help order; type and default are ConvertConfig's.
@@ -193,7 +222,16 @@ def run_convert(config: ConvertConfig) -> None:
     """Convert with one progress line (frames, the episode being written); the encoders' and lerobot's
     output goes to OUT/convert.log."""
     from sam3d.annotate.ingest.convert import run
+    from sam3d.annotate.ingest.lerobot_v21 import convert_v21, is_v2, summary_line
 
+    if is_v2(config.src):  # a LeRobot v2.x folder: lerobot's converter, on the episodes present
+        console.say(f"converting the LeRobot v2.1 dataset {config.src} to v3.0 with lerobot's converter")
+        with console.library_log(Path(config.out) / "convert.log"):
+            report = convert_v21(Path(config.src), Path(config.out), config.overwrite)
+        console.result(
+            summary_line(report, Path(config.out)) + f"; library output in {Path(config.out) / 'convert.log'}"
+        )
+        return
     with (
         console.library_log(Path(config.out) / "convert.log"),
         console.progress("converting", unit="frames") as bar,

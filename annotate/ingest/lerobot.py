@@ -24,6 +24,7 @@ from sam3d.annotate.ingest.lerobot_local import (
     absent_note,
     check_folder,
     offline,
+    short_list,
     v2_message,
 )
 
