@@ -74,4 +74,11 @@ def verify(
         f"{store}: {verdict}: {report.episodes_done}/{report.episodes_planned} episodes done, "
         f"{report.rows} rows, {report.tokens} object tokens, {len(report.problems)} problem(s)"
     )
+    if report.absent_episodes:
+        from sam3d.schemas.verify import short_episodes
+
+        console.result(
+            f"{store}: {len(report.absent_episodes)} source episode(s) were absent from the dataset's local "
+            f"copy when it was annotated (files missing), not in the store: {short_episodes(report.absent_episodes)}"
+        )
     raise typer.Exit(report.exit_code)

@@ -46,6 +46,7 @@ class Report:
     rows: int = 0
     tokens: int = 0
     bytes_hashed: int = 0  # bytes whose sha256 was recomputed (0 with checksums=False: the quick mode)
+    absent_episodes: list[int] = field(default_factory=list)  # the source's, absent when it was annotated
 
     @property
     def exit_code(self) -> int:
@@ -81,6 +82,7 @@ def verify_store(
         )
     done = done_episodes(entries)
     planned = set(manifest.episodes)
+    report.absent_episodes = list(manifest.source.absent_episodes)
     report.episodes_planned, report.episodes_done = len(planned), len(done)
     for e in sorted(set(done) - planned):
         report.add(root / layout.JOURNAL, f"episode {e} is journalled done but not planned in the manifest")
@@ -276,3 +278,7 @@ def _verify_episode(root: Path, m: Manifest, entry: JournalEntry, report: Report
             paths["tokens"],
             f"episode {ep}: rows cover {offsets[-1] + counts[-1]} tokens, pack holds {n_pack}",
         )
+
+
+def short_episodes(episodes: list[int], n: int = 10) -> str:
+    return ", ".join(map(str, episodes[:n])) + (f" ... ({len(episodes)} in all)" if len(episodes) > n else "")

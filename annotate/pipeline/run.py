@@ -199,6 +199,8 @@ def _run(cfg: AnnotateConfig, echo) -> dict[str, Any]:
         with journal.journal_lock(out):
             writer.write_episode(result.subtasks, result.rows, result.tokens)
         totals.add(result, time.perf_counter() - t0)
+        if plan is not None and result.episode_index in plan.rerun:
+            plan.ran[result.episode_index] = dict(result.ran, camera_frames=len(result.rows))
         progress.update(totals)
 
     with Progress(len(todo), enabled=cfg.progress, echo=echo) as progress, BackgroundWriter(write) as bg:
@@ -219,6 +221,7 @@ def _run(cfg: AnnotateConfig, echo) -> dict[str, Any]:
                 view.source.fingerprint,
                 cameras,
                 plan.reviser(subtask_step) if plan else None,
+                plan.previous(out) if plan else None,
             )
             run_local(annotator, view.episodes_of, todo, on_start, bg.submit)
 
@@ -299,7 +302,13 @@ def finish(
         selection,
         done,
         totals,
-        {"verify": report.exit_code, "complete": complete, "config": cfg.to_json_dict()},
+        {
+            "verify": report.exit_code,
+            "complete": complete,
+            "config": cfg.to_json_dict(),
+            # A partial local copy's episodes that were not there (files missing): not annotated.
+            "absent_episodes": report.absent_episodes,
+        },
     )
     if plan is not None:
         lengths = {e: r["frames"] for e, r in read_records(out, plan.rerun).items()}
@@ -309,6 +318,7 @@ def finish(
             "recomputed": {str(e): why for e, why in plan.rerun.items()},
             "marked": {str(e): m for e, m in plan.marked.items()},
             "rejected": plan.edits.rejected,
+            "ran": {str(e): r for e, r in plan.ran.items()},  # model calls each re-run episode took
         }
     with journal.journal_lock(out):  # shards finishing together: one summary write at a time
         atomic_write(out / SUMMARY, (json.dumps(summary, indent=1) + "\n").encode())
