@@ -39,48 +39,17 @@ CAMERAS = {"agentview": "agent", "robot0_eye_in_hand": "wrist"}
 RES = 256
 
 
-def goal_targets(parsed: dict, names: list[str]) -> list[str]:
-    """Instance names of the objects a BDDL goal is about: each predicate's first argument, a region mapped
-    to the longest object or fixture name it starts with."""
-    out = []
-    for pred in parsed["goal_state"]:
-        arg = pred[1]
-        owner = max((n for n in names if arg == n or arg.startswith(n + "_")), key=len, default=None)
-        if owner is not None and owner not in out:
-            out.append(owner)
-    return out
-
-
-def render_instances(env, renderer, camera: str) -> np.ndarray:
-    """`H W` array of robosuite instance names' indices (-1: none) in the dataset's orientation."""
-    import mujoco
-
-    inner = env.env
-    renderer.update_scene(inner.sim.data._data, camera=camera)
-    seg = renderer.render()  # H W 2: object id, object type; rows top-first
-    g2i = inner.model.geom_ids_to_instances
-    names = list(inner.model.instances_to_ids)
-    lut = {g: names.index(i) for g, i in g2i.items()}
-    ids = np.where(seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM), seg[..., 0], -1)
-    flat = np.array([lut.get(int(g), -1) for g in range(int(ids.max()) + 1)] + [-1], np.int64)
-    inst = flat[ids]
-    # robosuite's observations are MuJoCo's image upside down (OpenGL rows); the datasets store those
-    # rotated 180 degrees (`sam3d.train.eval.libero_env.dataset_view`).
-    obs = inst[::-1]
-    return np.ascontiguousarray(obs[::-1, ::-1])
-
-
 def measure(suites: list[str], states: int, tasks: int = 10) -> dict:
     from sam3d.train.eval.libero_setup import prepare_libero
 
     prepare_libero()
-    import mujoco
     from libero.libero import benchmark, get_libero_path
     from libero.libero.envs import OffScreenRenderEnv
 
     from sam3d.annotate.teacher.geometry import crop_window
     from sam3d.schemas.grid import token_cells
     from sam3d.schemas.manifest import StudentGrid, TokenMaskRule
+    from sam3d.train.eval.libero_truth import InstanceCamera, goal_targets
 
     grid, rule, legacy = StudentGrid(), TokenMaskRule(), TokenMaskRule(fallback="none")
     results = {}
@@ -97,15 +66,14 @@ def measure(suites: list[str], states: int, tasks: int = 10) -> dict:
             renderer = None
             try:
                 env.reset()  # (re)builds the simulation: the renderer binds to this one
-                renderer = mujoco.Renderer(env.env.sim.model._model, RES, RES)
-                renderer.enable_segmentation_rendering()
-                names = list(env.env.model.instances_to_ids)
+                renderer = InstanceCamera(env.env, RES)
+                names = renderer.names
                 targets = goal_targets(env.env.parsed_problem, names)
                 inits = bench.get_task_init_states(task_id)
                 for s in range(min(states, len(inits))):
                     env.set_init_state(inits[s])
                     for cam, short in CAMERAS.items():
-                        inst = render_instances(env, renderer, cam)
+                        inst = renderer.instances(cam)
                         for target in targets:
                             mask = inst == names.index(target)
                             row = {"task": task_id, "state": s, "camera": short, "target": target}

@@ -143,10 +143,15 @@ def build_steps(
         subtasks = build_subtask_step(cfg)
 
     device = resolve_device(cfg.device)
-    detector = load_detector(paths.detector, device=device, dtype=cfg.dtype, batch_size=cfg.batch_size)
-    segmenter = load_segmenter(paths.segmenter, device=device, dtype=cfg.dtype, batch_size=cfg.batch_size)
     gcfg = GroundingConfig(**stage_fields(cfg, GROUNDING_FIELDS), token_mask=token_rule(cfg), grid=grid)
-    grounding = GroundingStep(detector=detector, segmenter=segmenter, settings=gcfg)
+    if cfg.grounding == "oracle":
+        from sam3d.annotate.grounding.oracle import OracleGroundingStep, check_truth
+
+        grounding = OracleGroundingStep(dataset=check_truth(cfg.dataset), settings=gcfg)
+    else:
+        detector = load_detector(paths.detector, device=device, dtype=cfg.dtype, batch_size=cfg.batch_size)
+        segmenter = load_segmenter(paths.segmenter, device=device, dtype=cfg.dtype, batch_size=cfg.batch_size)
+        grounding = GroundingStep(detector=detector, segmenter=segmenter, settings=gcfg)
 
     teacher_dtype = (
         None if cfg.dtype == "auto" else {"bf16": "bfloat16", "fp32": "float32"}.get(cfg.dtype, cfg.dtype)

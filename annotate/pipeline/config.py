@@ -29,7 +29,8 @@ TeacherInputs = Literal["image", "image+mask"]  # the RGB branch, or also SAM 3D
 TeacherPreset = Literal["sam3d", "dinov2-full"]  # named target settings (annotate.teacher.TARGET_PRESETS)
 TokenFallback = Literal["best-covered", "none"]  # a mask too small for any cell by tau: best cells, or none
 TokenDtype = Literal["float16", "float32", "int8"]
-Grounding = Literal["models", "oracle"]  # detector + SAM2, or the simulator's true masks (annotate.grounding.oracle)
+# The detector + SAM2, or the simulator's true masks (annotate.grounding.oracle).
+Grounding = Literal["models", "oracle"]
 
 
 class ConfigError(UserError, ValueError):

@@ -17,17 +17,26 @@ from dataclasses import dataclass
 
 from sam3d.annotate.subtasks.evidence import Event
 
-# Cost of giving a subtask of a kind (grasp, contact, None) an event of a kind, or none.
+# Cost of giving a subtask of a kind (grasp, contact, None) an event of a kind, or none. A "miss" (the
+# hand closed on nothing) is free in a contact subtask (a press with the fingers closed) and in a grasp
+# subtask only as the retry of a grasp after it in the same subtask.
 _COST = {
     ("grasp", "grasp"): 0.0,
     ("grasp", "contact"): 1.0,  # a stray low stretch next to a grasp
+    ("grasp", "miss"): 0.0,
     ("contact", "grasp"): 3.0,
     ("contact", "contact"): 0.0,
+    ("contact", "miss"): 0.0,
     (None, "grasp"): 0.0,
     (None, "contact"): 0.2,
+    (None, "miss"): 0.2,
 }
 _EMPTY = {"grasp": 4.0, "contact": 2.0, None: 2.0}
-_EXTRA_GRASP = 2.0  # a second grasp cycle in one subtask (a regrasp)
+_EXTRA_GRASP = 2.0  # a second grasp cycle in one subtask that is no regrasp of the first
+_EXTRA_REGRASP = 0.2  # the same object grasped again where it was let go (a slip, a drop)
+_SPLIT_REGRASP = 1.0  # a regrasp opening a subtask: it belongs to the object grasped before it
+_MISS_AFTER = 0.3  # a closure on nothing after a grasp subtask's last grasp (no grasp left to retry)
+_MISS_ALONE = 3.0  # a grasp subtask whose only closures held nothing
 _EXTRA_CONTACT = 0.3
 
 
@@ -35,11 +44,19 @@ def _group_cost(kind: str | None, events: Sequence[Event]) -> float:
     if not events:
         return _EMPTY[kind]
     cost = sum(_COST[(kind, e.kind)] for e in events)
-    grasps = sum(e.kind == "grasp" for e in events)
-    contacts = len(events) - grasps
-    cost += _EXTRA_GRASP * max(0, grasps - 1)
-    if kind == "contact" or (kind is None and grasps == 0):
-        cost += _EXTRA_CONTACT * max(0, contacts - 1)
+    grasps = [e for e in events if e.kind == "grasp"]
+    contacts = sum(e.kind == "contact" for e in events)
+    cost += sum(_EXTRA_REGRASP if e.regrasp else _EXTRA_GRASP for e in grasps[1:])
+    if events[0].kind == "grasp" and events[0].regrasp:
+        cost += _SPLIT_REGRASP
+    if kind == "grasp":
+        last = max((i for i, e in enumerate(events) if e.kind == "grasp"), default=-1)
+        if last < 0 and any(e.kind == "miss" for e in events):
+            cost += _MISS_ALONE
+        cost += _MISS_AFTER * sum(e.kind == "miss" for e in events[last + 1 :]) if last >= 0 else 0.0
+    if kind == "contact" or (kind is None and not grasps):
+        presses = contacts + sum(e.kind == "miss" for e in events)
+        cost += _EXTRA_CONTACT * max(0, presses - 1)
     return cost
 
 

@@ -7,6 +7,10 @@
   fully-closed width is known (mirrored finger joints: 0) a run that reaches it is a miss; otherwise a run
   is a miss only when it closes clearly further than another run that stopped on an object (a single
   channel whose every closure reads the same gives no way to tell, so all count, as before).
+- **Closures on nothing** are their own events ("miss"): a retry of the grasp that follows, or a press
+  made with the fingers closed (the alignment decides, by the subtasks' kinds). A grasp that closes where
+  the grasp before it released is a **regrasp** of the same object (it slipped, or was set down and taken
+  again), which stays in that object's subtask.
 - **Interactions with the hand open** (a push, a turn, a press): the hand comes down to the object and works
   slowly, then leaves. `transit` is high while the hand travels (high and fast) and low while it works;
   between two grasps, a low stretch that is not the approach to the next grasp or the lift after the last
@@ -26,13 +30,34 @@ import numpy as np
 class Event:
     """An interaction: frames [start, end) (end: first frame after it)."""
 
-    kind: str  # "grasp" (a cycle that held something) or "contact"
+    kind: str  # "grasp" (a cycle that held something), "miss" (a closure on nothing) or "contact"
     start: int
     end: int
     misses: int = 0  # missed closures before a grasp that belong to it (retries)
     # A grasp's own frames (first close .. release) before its approach and lift were added: subtasks that
     # found no event of their own share the travel from here.
     core: tuple[int, int] | None = None
+    # A grasp that closes where the grasp before it released (within `REGRASP_RADIUS`): the same object
+    # picked up again after a slip or a drop, not the next subtask's.
+    regrasp: bool = False
+
+
+REGRASP_RADIUS = 0.05  # metres, in the hand's xy: where a dropped object lies after it slipped
+
+
+def hand_xy(state: np.ndarray | None, names: Sequence[str] | None = None) -> np.ndarray | None:
+    """`(T, 2)` hand position in the horizontal plane (metres) when the state says where the hand is in
+    Cartesian terms (dims named x/y/z, or LIBERO's layout); None otherwise (joint space: no distances)."""
+    if state is None or np.ndim(state) != 2 or state.shape[0] < 2:
+        return None
+    s = np.asarray(state, dtype=np.float64)
+    dims, z = _position_dims(s, names, set())
+    if z is None:
+        return None
+    xy = [i for i in dims if i != z][:2]
+    if len(xy) < 2:
+        return None
+    return np.stack([_fill_nan(s[:, i]) for i in xy], axis=1)
 
 
 def _fill_nan(x: np.ndarray) -> np.ndarray:

@@ -13,16 +13,18 @@ evidence that set each boundary.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal
 
 import numpy as np
 
 from sam3d.annotate.subtasks.align import align_events, place_boundaries, vlm_spans_off_grasps
 from sam3d.annotate.subtasks.evidence import (
+    REGRASP_RADIUS,
     Event,
     contact_events,
     finger_width,
+    hand_xy,
     held_runs,
     mirrored_fingers,
     transit_signal,
@@ -314,32 +316,30 @@ def _events(
     grip_idx: int | None,
     config: AssignmentConfig,
 ) -> list[Event]:
-    """Grasp cycles (each with the missed closures just before it) and the contacts between them."""
+    """Grasp cycles (regrasps marked), closures on nothing ("miss": a retry, or a press with the fingers
+    closed; the alignment decides) and the hand-open contacts between them."""
     events: list[Event] = []
-    misses: list[tuple[int, int]] = []
     if chosen is not None:
-        pending: list[tuple[int, int]] = []
+        xy = hand_xy(full, names)
+        last_release: int | None = None
         for (c, o), h in zip(*chosen, strict=True):
-            if h:
-                start = pending[0][0] if pending else c
-                events.append(Event("grasp", start, o, len(pending), (start, o)))
-                pending = []
-            else:
-                pending.append((c, o))
-        if pending and events:  # closures on nothing after the last grasp: part of it
-            last = events[-1]
-            end = pending[-1][1]
-            events[-1] = Event("grasp", last.start, end, last.misses + len(pending), (last.start, end))
-        elif pending:
-            misses = pending
+            if not h:
+                events.append(Event("miss", c, o, core=(c, o)))
+                continue
+            again = (
+                last_release is not None
+                and xy is not None
+                and float(np.linalg.norm(xy[c] - xy[min(last_release, length - 1)])) < REGRASP_RADIUS
+            )
+            events.append(Event("grasp", c, o, core=(c, o), regrasp=again))
+            last_release = o
     exclude: list[int] = []
     if full is not None and full.ndim == 2:
         pair = mirrored_fingers(full)
         exclude = list(pair) if pair else [full.shape[1] - 1 if grip_idx is None else grip_idx]
     motion = transit_signal(full, names, exclude) if full is not None else None
     if motion is None:
-        # No motion: closures on nothing are the only interactions there are (a press with a closed hand).
-        return events or [Event("contact", c, o) for c, o in misses]
+        return events
     transit, moving = motion
     bounds = [(0, False)] + [(e.start, True) for e in events] + [(length, False)]
     ends = [(0, False)] + [(e.end, True) for e in events]
@@ -355,10 +355,10 @@ def _events(
         hi = found[-1].end if found else a
         if before and lift_end < lo:
             g = grown[i - 1]
-            grown[i - 1] = Event(g.kind, g.start, max(g.end, lift_end), g.misses, g.core)
+            grown[i - 1] = replace(g, end=max(g.end, lift_end))
         if after and approach_start > hi:
             g = grown[i]
-            grown[i] = Event(g.kind, min(g.start, approach_start), g.end, g.misses, g.core)
+            grown[i] = replace(g, start=min(g.start, approach_start))
         contacts.append(found)
     out: list[Event] = list(contacts[0])
     for g, found in zip(grown, contacts[1:], strict=True):

@@ -163,6 +163,12 @@ def calvin_cmd(
     )
 
 
+from sam3d.train.eval.annotate_cli import CONTEXT as _ANNOTATE_CONTEXT  # noqa: E402
+from sam3d.train.eval.annotate_cli import annotate_cmd  # noqa: E402
+
+eval_app.command("annotate", context_settings=_ANNOTATE_CONTEXT)(annotate_cmd)
+
+
 probe_app = typer.Typer(
     add_completion=False,
     no_args_is_help=True,

@@ -93,10 +93,14 @@ def test_held_frames_stay_on_their_subtask_and_contacts_between_grasps():
             cycles = detect_gripper_events(ep.action[:, -1]).cycles(ep.length)
             width = ep.state[:, 6] - ep.state[:, 7]
             held = [c for c, h in zip(cycles, held_runs(cycles, width, 0.0), strict=True) if h]
-            assert len(held) == sum(k == "grasp" for k in [subtask_kind(t) for t, _, _ in ep.subtasks])
+            regrasps = case == "slip_regrasp"  # the slipped object is held twice
+            grasps = sum(k == "grasp" for k in [subtask_kind(t) for t, _, _ in ep.subtasks])
+            assert len(held) == grasps + regrasps
             starts = [s for s, _ in a.spans[1:]]
             assert not any(c < b < o for c, o in held for b in starts), (case, seed)
-            if case == "place_press_place":
+            if regrasps:  # both holds of the slipped object stay in its subtask
+                assert held[1][1] <= starts[0] <= held[2][0], (seed, held, starts)
+            if case in ("place_press_place", "closed_press"):
                 assert held[0][1] <= starts[0] and starts[1] <= held[1][0]
             if case == "place_then_push":
                 assert starts[0] >= held[0][1]
