@@ -103,7 +103,11 @@ def run(config: SubtasksConfig) -> dict[str, Any]:
             "--instruction and --task-map override a dataset's instructions: they need --dataset"
         )
     decomposer = build_decomposer(config)
-    if config.instruction is not None and decomposer.sees_frames:
+    if (
+        config.instruction is not None
+        and decomposer.sees_frames
+        and not getattr(decomposer, "frames_optional", False)
+    ):
         raise UsageError(
             "a vision-language model looks at an episode's frames: give --dataset (or --vision no)"
         )

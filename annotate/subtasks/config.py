@@ -11,14 +11,15 @@ from sam3d.annotate.subtasks.backends import LocalCausalLMBackend, OpenAIChatBac
 from sam3d.annotate.subtasks.decompose import LLMDecomposer, RuleDecomposer, SubtaskCache
 from sam3d.annotate.subtasks.prompt import DEFAULT_PROMPT, load_prompt
 from sam3d.annotate.subtasks.temporal import AssignmentConfig
-from sam3d.annotate.subtasks.vlm import VLM_PROMPT, LocalVisionBackend, VLMDecomposer
+from sam3d.annotate.subtasks.vlm import VLM_PROMPT, FramesWhenVague, LocalVisionBackend, VLMDecomposer
 from sam3d.errors import UserError
 from sam3d.schemas.fileio import cache_root
 
 # The decomposer: the deterministic rules, an OpenAI-compatible chat endpoint, or a local causal LM.
 Backend = Literal["rules", "openai", "local"]
 # Does the LLM look at the frames (a vision-language model given contact sheets)? auto: a local model
-# whose config has a vision part does; an endpoint does not unless told.
+# whose config has a vision part does; an endpoint does when the instruction names no target (the frames
+# are what the answer rests on), not otherwise.
 Vision = Literal["auto", "yes", "no"]
 Gripper = get_type_hints(AssignmentConfig)["gripper"]  # the channel the frames are assigned by
 
@@ -119,11 +120,15 @@ def _build_inner(config: SubtasksConfig):
         backend = LocalVisionBackend(path=config.model_path, max_new_tokens=config.max_new_tokens)
     # A VLM decomposer takes the LLM one's settings and adds the contact sheets of the frames.
     decomposer = VLMDecomposer if vision else LLMDecomposer
-    return decomposer(
-        backend=backend,
-        prompt=prompt,
-        max_attempts=config.attempts,
-        max_subtasks=config.max_subtasks,
-        fallback=config.fallback,
-        cache=cache,
-    )
+    settings = {
+        "max_attempts": config.attempts,
+        "max_subtasks": config.max_subtasks,
+        "fallback": config.fallback,
+        "cache": cache,
+    }
+    chosen = decomposer(backend=backend, prompt=prompt, **settings)
+    if config.backend == "openai" and config.vision == "auto":
+        # An endpoint may serve a vision model: shown the frames when the instruction names no target.
+        vlm = VLMDecomposer(backend=backend, prompt=load_prompt(VLM_PROMPT), **settings)
+        return FramesWhenVague(chosen, vlm, config.max_subtasks)
+    return chosen

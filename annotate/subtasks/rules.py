@@ -41,7 +41,8 @@ WAYS_OUT = (
     'give every episode an instruction the rules can read with --instruction "pick up the cube and place '
     "it in the box\", map the dataset's task strings to instructions or to explicit subtasks with "
     "--task-map FILE.toml, or let a vision-language model name the targets from the frames with "
-    "--llm openai|local"
+    "--llm openai|local (an OpenAI-compatible endpoint: --llm openai --llm-url URL --llm-model NAME "
+    "--llm-vision yes)"
 )
 
 

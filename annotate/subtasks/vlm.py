@@ -197,6 +197,41 @@ class VLMDecomposer:
         return rules_fallback(self.label, instruction, summary, attempts, self.fallback, self.max_subtasks)
 
 
+@dataclass(frozen=True)
+class FramesWhenVague:
+    """`--llm openai --llm-vision auto`: an instruction that names its targets goes to the text LLM; one
+    that names none ("pick and place": the rules find no target in it) goes to the VLM with the episode's
+    frames, since the frames are all its answer can rest on (and a target seen in them is accepted)."""
+
+    text: Any  # LLMDecomposer
+    vision: VLMDecomposer
+    max_subtasks: int = DEFAULT_MAX_SUBTASKS
+    sees_frames: ClassVar[bool] = True
+    frames_optional: ClassVar[bool] = True  # an instruction alone is decomposed by the text LLM
+
+    @property
+    def label(self) -> str:
+        return self.text.label
+
+    def describe(self) -> dict[str, Any]:
+        return {"vision": "auto: when the instruction names no target", **self.vision.describe()}
+
+    def vague(self, instruction: str) -> bool:
+        from sam3d.annotate.subtasks.clauses import RuleParseError
+        from sam3d.annotate.subtasks.decompose import RuleDecomposer
+
+        try:
+            RuleDecomposer(max_subtasks=self.max_subtasks).decompose(instruction)
+        except RuleParseError:
+            return True
+        return False
+
+    def decompose(self, instruction: str, episode: Any = None) -> Decomposition:
+        if episode is not None and self.vague(instruction):
+            return self.vision.decompose(instruction, episode)
+        return self.text.decompose(instruction)
+
+
 def is_vision_model(path: str | Path) -> bool:
     """Does the save_pretrained folder hold a vision-language model (its config has a vision part)?"""
     try:

@@ -34,7 +34,7 @@ class Seen:
 class ChatServer:
     """Each request pops the next behaviour; when the script is empty, `default` is played.
     Behaviours: ("good", answer_dict) | ("content", raw_text) | ("invalid_json",) | ("sleep", seconds)
-    | ("status", code) | ("429", retry_after_header)."""
+    | ("status", code) | ("429", retry_after_header) | ("answer_from", function of the request body)."""
 
     url: str
     script: deque = field(default_factory=deque)
@@ -98,6 +98,8 @@ def chat_server():
                 return self._send(200, _completion(json.dumps(behaviour[1]), model))
             if kind == "content":
                 return self._send(200, _completion(behaviour[1], model))
+            if kind == "answer_from":  # a function of the request: a server that looks at what it got
+                return self._send(200, _completion(json.dumps(behaviour[1](body)), model))
             if kind == "invalid_json":
                 return self._send(
                     200, _completion('{"subtasks": [{"text": "turn on the stove", "target": ', model)
