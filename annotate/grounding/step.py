@@ -177,6 +177,8 @@ class Grounded:
 
 
 _TOKEN_KEYS = ("token_mask", "grid")  # config the cached rows do not depend on
+_ROW_FIELDS = ("episode_index", "frame_index", "index", "camera", "has_target", "score", "mask_height")
+_ROW_FIELDS += ("mask_width", "mask_rle")
 
 
 @dataclass(frozen=True)
@@ -217,7 +219,7 @@ class GroundingStep:
             cameras=work.cameras,
             index_start=work.index_start,
         )
-        out = self.ground(episode)
+        out = self.ground(episode, self._reusable(work))
         c = out.calls
         rows = [r.to_row() for r in out.results]
         for row in rows:
@@ -228,6 +230,55 @@ class GroundingStep:
             {"detector": c.detector, "segmenter": c.segmenter_image + c.segmenter_video},
             {"detector": c.seconds["detector"], "segmenter": c.seconds["segmenter"]},
         )
+
+    def _reusable(self, work: EpisodeWork) -> dict[tuple[str, int], list[FrameResult]]:
+        """(camera, subtask) -> the results an edited episode's previous grounding already has for that
+        subtask: the same target phrase over the same frames, after the same earlier subtasks of that
+        phrase (whose objects the tracker skips), so its tracking would come out the same."""
+        prev = work.previous
+        old = getattr(prev, "grounding", None)
+        n_cam = len(work.cameras)
+        if old is None or len(old.rows) != prev.subtasks.length * n_cam:
+            return {}
+        new_subs, old_subs = work.outputs["subtasks"].subtasks, prev.subtasks.subtasks
+
+        def chain(subs, k):
+            phrase = normalize_phrase(subs[k].target)
+            return [
+                (s.start_frame, s.end_frame) for s in subs[: k + 1] if normalize_phrase(s.target) == phrase
+            ]
+
+        out = {}
+        for k, s in enumerate(new_subs):
+            j = next(
+                (
+                    j
+                    for j, o in enumerate(old_subs)
+                    if normalize_phrase(o.target) == normalize_phrase(s.target)
+                    and chain(old_subs, j) == chain(new_subs, k)
+                ),
+                None,
+            )
+            if j is None:
+                continue
+            for c, cam in enumerate(work.cameras):
+                rows = [
+                    (t * n_cam + c, old.rows[t * n_cam + c]) for t in range(s.start_frame, s.end_frame + 1)
+                ]
+                if any(r["camera"] != cam for _, r in rows):
+                    return {}
+                out[(cam, k)] = [
+                    FrameResult(
+                        **{f: r[f] for f in _ROW_FIELDS},
+                        box=tuple(r["box"]) if r["box"] is not None else None,
+                        subtask_index=k,
+                        token_mask=old.token_masks[i],
+                        source="track" if r["has_target"] else "none",
+                        reason=old.reasons[i],
+                    )
+                    for i, r in rows
+                ]
+        return out
 
     def dump(self, value: Grounded) -> Any:
         return {"rows": value.rows, "reasons": value.reasons}
@@ -246,14 +297,17 @@ class GroundingStep:
             return np.zeros(self.settings.grid.tokens_per_camera, dtype=bool)
         return grid.token_mask(mask, self.settings.grid, self.settings.token_mask)
 
-    def ground(self, episode: GroundingEpisode) -> EpisodeGrounding:
+    def ground(
+        self, episode: GroundingEpisode, reuse: Mapping[tuple[str, int], list[FrameResult]] | None = None
+    ) -> EpisodeGrounding:
+        """`reuse`: (camera, subtask) -> results taken as they are instead of tracking that subtask."""
         per_cam: dict[str, list[FrameResult]] = {}
         calls = Calls()
         det, seg = self.detector, self.segmenter
         for cam in episode.cameras:
             before = (det.stats.frames, det.stats.batches, seg.image_stats.frames, seg.video_stats.frames)
             secs = (det.stats.seconds, seg.image_stats.seconds + seg.video_stats.seconds)
-            per_cam[cam] = self._camera(episode, cam)
+            per_cam[cam] = self._camera(episode, cam, reuse or {})
             after = (det.stats.frames, det.stats.batches, seg.image_stats.frames, seg.video_stats.frames)
             keys = ("detector", "detector_batches", "segmenter_image", "segmenter_video")
             counts = {k: a - b for k, a, b in zip(keys, after, before, strict=True)}
@@ -265,13 +319,18 @@ class GroundingStep:
         results = [per_cam[cam][t] for t in range(episode.subtasks.length) for cam in episode.cameras]
         return EpisodeGrounding(episode_index=episode.episode_index, results=results, calls=calls)
 
-    def _camera(self, episode: GroundingEpisode, cam: str) -> list[FrameResult]:
+    def _camera(self, episode: GroundingEpisode, cam: str, reuse) -> list[FrameResult]:
         frames = episode.frames[cam]
         h, w = np.asarray(frames[0:1]).shape[1:3]
         placed_by_phrase: dict[str, list[Box | None]] = {}
         out: list[FrameResult] = []
         for sub_idx, sub in enumerate(episode.subtasks.subtasks):
             placed = placed_by_phrase.setdefault(normalize_phrase(sub.target), [])
+            if (cam, sub_idx) in reuse:
+                done = reuse[(cam, sub_idx)]
+                placed.append(next((f.box for f in reversed(done) if f.has_target), None))
+                out.extend(done)
+                continue
             span = SpanTracker(
                 self.detector,
                 self.segmenter,

@@ -7,6 +7,7 @@ writer per process and the order of its lines does not depend on which worker fi
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -16,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from sam3d.annotate.pipeline.cache import StepCache, encode
-from sam3d.annotate.pipeline.step import KINDS, EpisodeWork, Step, step_key
+from sam3d.annotate.pipeline.step import KINDS, EpisodeWork, Previous, Step, step_key
 from sam3d.errors import FailedError
 from sam3d.schemas import codec, grid
 from sam3d.schemas.fileio import atomic_write, sha256_bytes
@@ -40,6 +41,7 @@ class EpisodeResult:
     cache_hits: dict[str, bool] = field(default_factory=dict)
     # step-cache entries to write, (path, bytes), before the episode's files (see `write_pending`)
     cache_writes: list[tuple[Path, bytes]] = field(default_factory=list)
+    ran: dict[str, int] = field(default_factory=dict)  # model calls this run made (cache hits excluded)
 
     def write_pending(self) -> None:
         """Write the step-cache entries. Called before the episode is journalled done, so a store whose
@@ -71,6 +73,8 @@ class EpisodeAnnotator:
     # (episode, the subtasks step's output) -> the reviewer's version of it, or None: no edit
     # (`annotate.review.apply.revise`); the steps after it key their cache on what it returns.
     revise: Callable[[Any, EpisodeSubtasks], EpisodeSubtasks | None] | None = None
+    # episode -> how the store has it now (`step.Previous`), for an edited episode the run re-annotates
+    previous: Callable[[int], Previous | None] | None = None
 
     def __post_init__(self) -> None:
         self._keys = {s.name: step_key(s) for s in self.steps}
@@ -82,9 +86,13 @@ class EpisodeAnnotator:
         calls = dict.fromkeys(KINDS, 0)
         seconds = dict.fromkeys(KINDS, 0.0)
         hits: dict[str, bool] = {}
+        ran: dict[str, int] = {}
         pending: list[tuple[Path, bytes]] = []
+        work.previous = self.previous(e) if self.previous is not None else None
         for step in self.steps:
             key = self._keys[step.name]
+            if work.previous is not None and step.name == "grounding" and step.cached and self.cache:
+                work.previous = self._with_grounding(work.previous, step, key, e)
             ih = StepCache.input_hash(self.fingerprint, e, {n: digests[n] for n in step.needs})
             entry = self.cache.get(key, e, ih) if (step.cached and self.cache is not None) else None
             if entry is not None:
@@ -105,6 +113,8 @@ class EpisodeAnnotator:
                     ) from err
                 work.outputs[step.name] = out.value
                 step_calls = out.calls
+                for k, v in out.calls.items():
+                    ran[k] = ran.get(k, 0) + int(v)
                 for k, v in out.seconds.items():
                     seconds[k] = seconds.get(k, 0.0) + v
                 if step.cached and self.cache is not None:
@@ -123,8 +133,15 @@ class EpisodeAnnotator:
         t0 = time.perf_counter()
         result = self._assemble(work, calls)
         seconds["assemble"] = time.perf_counter() - t0
-        result.seconds, result.cache_hits, result.cache_writes = seconds, hits, pending
+        result.seconds, result.cache_hits, result.cache_writes, result.ran = seconds, hits, pending, ran
         return result
+
+    def _with_grounding(self, previous: Previous, step: Step, key: str, e: int) -> Previous:
+        """`previous` with the grounding the step cache keeps for its subtasks (what the store was made from)."""
+        subtasks = next(s for s in self.steps if s.name == "subtasks")
+        digest = sha256_bytes(encode(subtasks.dump(previous.subtasks)))
+        entry = self.cache.get(key, e, StepCache.input_hash(self.fingerprint, e, {"subtasks": digest}))
+        return dataclasses.replace(previous, grounding=None if entry is None else step.load(entry.value))
 
     def _assemble(self, work: EpisodeWork, calls: dict[str, int]) -> EpisodeResult:
         subtasks: EpisodeSubtasks = work.outputs["subtasks"]

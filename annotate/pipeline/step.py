@@ -31,6 +31,9 @@ class EpisodeWork:
     cameras: tuple[str, ...]
     index_start: int  # LeRobot's global index of frame 0
     outputs: dict[str, Any] = field(default_factory=dict)
+    # An edited episode re-annotated (`annotate --edits`): its subtasks, grounding and rows as the store
+    # had them (`annotate.review.apply.Previous`), for the steps to take what the edit left as it was.
+    previous: Any = None
 
     @property
     def episode_index(self) -> int:
@@ -43,6 +46,16 @@ class StepOutput:
     # model kind -> invocations (a batch counts once per frame in it), and -> wall seconds
     calls: dict[str, int] = field(default_factory=dict)
     seconds: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Previous:
+    """An edited episode as the store has it before `annotate --edits` re-annotates it."""
+
+    subtasks: Any  # schemas.records.EpisodeSubtasks
+    rows: list[dict[str, Any]]  # the store's frame rows, (frame, camera) order
+    tokens: list[np.ndarray] | None  # per row, its stored targets (None: not to be reused, e.g. int8)
+    grounding: Any = None  # the grounding step's output for `subtasks` (from the step cache), if kept
 
 
 class Step(Protocol):

@@ -76,6 +76,7 @@ class EditPlan:
     sha256: str
     rerun: dict[int, list[str]] = field(default_factory=dict)  # finished episodes that re-run -> why
     marked: dict[int, str] = field(default_factory=dict)  # episode -> its new mark ("rejected", "accepted")
+    ran: dict[int, dict[str, int]] = field(default_factory=dict)  # re-run episode -> model calls it took
 
     def reviser(self, step):
         """The annotator's hook (`EpisodeAnnotator.revise`) applying these edits to an episode's subtasks."""
@@ -85,6 +86,36 @@ class EditPlan:
             return None if edit is None or edit.supervision is None else revise(step, episode, auto, edit)
 
         return apply
+
+    def previous(self, store: Path):
+        """The annotator's hook (`EpisodeAnnotator.previous`): an episode this plan re-runs, as the store
+        has it before (its subtasks, rows and targets), so the steps keep what its edit left unchanged.
+        int8 targets are not reused (requantising them is not exact)."""
+        import numpy as np
+
+        from sam3d.annotate.pipeline.step import Previous
+        from sam3d.schemas.store import StoreReader
+
+        opened: list[StoreReader] = []
+
+        def get(e: int) -> Previous | None:
+            if e not in self.rerun:
+                return None
+            if not opened:
+                opened.append(StoreReader(store))
+            reader = opened[0]
+            if e not in reader.done:
+                return None
+            rows = reader.rows(e).to_pylist()
+            tokens = None
+            if reader.manifest.token_pack.dtype != "int8":
+                n_cam = len(reader.cameras)
+                _, flat = reader.lookup([r["index"] for r in rows[::n_cam]])  # rows' order: frame, camera
+                ends = np.cumsum([r["token_count"] for r in rows])
+                tokens = [flat[end - r["token_count"] : end] for r, end in zip(rows, ends, strict=True)]
+            return Previous(reader.subtasks(e), rows, tokens)
+
+        return get
 
     def record(self) -> EditsRecord:
         return EditsRecord(
@@ -100,7 +131,14 @@ class EditPlan:
             f"edits {self.path}: {len(self.rerun)} episode(s) recomputed "
             f"({sum(frames.get(e, 0) for e in self.rerun)} frames), {len(self.edits.rejected)} rejected"
         ]
-        out += [f"  episode {e}: {'; '.join(why)}" for e, why in sorted(self.rerun.items())]
+        for e, why in sorted(self.rerun.items()):
+            out.append(f"  episode {e}: {'; '.join(why)}")
+            if e in self.ran:
+                r = self.ran[e]
+                out.append(
+                    f"    ran: detector {r.get('detector', 0)} frames, segmenter {r.get('segmenter', 0)}, teacher "
+                    f"{r.get('teacher', 0)} of {r['camera_frames']} camera-frames (the rest kept as they were)"
+                )
         out += [f"  episode {e}: {m} (recomputes nothing)" for e, m in sorted(self.marked.items())]
         return out
 

@@ -119,9 +119,11 @@ class TeacherStep:
 
         t0 = time.perf_counter()
         n_t = len(work.frames[cams[0]])
-        out = self._targets(work.episode_index, n_t, cams, decoded, token_masks, masks)
+        known = _unchanged(g.rows, g.token_masks, work.previous)
+        out = self._targets(work.episode_index, n_t, cams, decoded, token_masks, masks, known)
         seconds = time.perf_counter() - t0
-        ran = int(g.token_masks.any(axis=1).sum())  # frames without object tokens never reach the network
+        # frames without object tokens never reach the network, nor rows an edit left as they were
+        ran = int(g.token_masks.any(axis=1).sum()) - sum(1 for i in known if g.token_masks[i].any())
         tokens = TeacherTokens(out.row_tokens, out.token_mask.reshape(-1, out.token_mask.shape[-1]))
         return StepOutput(tokens, {"teacher": ran}, {"teacher": seconds})
 
@@ -147,7 +149,10 @@ class TeacherStep:
         frames: FrameReader,
         token_masks: Mapping[str, np.ndarray],
         masks: Mapping[str, Sequence[np.ndarray | None]] | None,
+        known: Mapping[int, np.ndarray] | None = None,
     ) -> EpisodeTargets:
+        """`known`: row (frame * V + camera) -> its targets, already made (an edit left the row as it was)."""
+        known = known or {}
         n_v, n_l = len(cams), self.grid.tokens_per_camera
         tm = {}
         for c in cams:
@@ -158,13 +163,21 @@ class TeacherStep:
                 raise TeacherInputError(
                     f"episode {episode_index} camera {c}: token masks {tm[c].shape}, expected ({n_t}, {n_l})"
                 )
-        need = [(t, v) for t in range(n_t) for v, c in enumerate(cams) if tm[c][t].any()]
+        need = [
+            (t, v)
+            for t in range(n_t)
+            for v, c in enumerate(cams)
+            if tm[c][t].any() and t * n_v + v not in known
+        ]
         # One ascending pass per camera, consumed in (frame, camera) order as batches fill.
         streams = {c: frames(c, [t for t, v in need if cams[v] == c]) for c in cams}
         d = self.teacher.target_dim(self.target_config)
         row_tokens = [np.zeros((0, d), np.float32) for _ in range(n_t * n_v)]
         out_mask = np.zeros((n_t, n_v, n_l), bool)
         windows: list[tuple[int, int, int, int] | None] = [None] * (n_t * n_v)
+        for i, tokens in known.items():
+            row_tokens[i] = tokens
+            out_mask[i // n_v, i % n_v] = tm[cams[i % n_v]][i // n_v]
         bs = self.target_config.batch_size
         for s in range(0, len(need), bs):
             chunk = need[s : s + bs]
@@ -184,3 +197,29 @@ class TeacherStep:
                 out_mask[t, v] = out.token_mask[j]
                 windows[t * n_v + v] = out.windows[j].box
         return EpisodeTargets(episode_index, cams, row_tokens, out_mask, windows)
+
+
+def _unchanged(rows: Sequence[dict], token_masks: np.ndarray, previous: Any) -> dict[int, np.ndarray]:
+    """Rows of an edited episode whose mask, box and token mask are what the store has (`previous`, see
+    `annotate.pipeline.step.EpisodeWork`): row -> the store's targets for it, which the teacher would
+    make again from the same frame and mask."""
+    old_rows, old_tokens = getattr(previous, "rows", None), getattr(previous, "tokens", None)
+    if old_rows is None or old_tokens is None or len(old_rows) != len(rows):
+        return {}
+    keys = ("frame_index", "camera", "has_target", "box", "mask_height", "mask_width", "mask_rle")
+    out = {}
+    for i, (new, old) in enumerate(zip(rows, old_rows, strict=True)):
+        same = all(_same(new[k], old[k]) for k in keys)
+        if same and codec.bitmap_pack(token_masks[i]) == old["token_mask"]:
+            out[i] = old_tokens[i]
+    return out
+
+
+def _same(a: Any, b: Any) -> bool:
+    if isinstance(a, (list, tuple)) or isinstance(b, (list, tuple)):
+        return (
+            a is not None
+            and b is not None
+            and np.allclose(np.asarray(a, float), np.asarray(b, float), 0, 1e-3)
+        )
+    return a == b

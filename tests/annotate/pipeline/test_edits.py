@@ -49,6 +49,8 @@ def test_a_concurrent_save_keeps_the_other_edit_and_a_stale_one_is_refused(tmp_p
     assert path.read_bytes() == before
 
 
+EPISODE_DIRS = ("subtasks", "frames", "tokens", "annotate")  # an episode's store files and its record
+
 # Each bad case of the issue's item 1, and what the error must name.
 BAD = {
     "unknown episode": ("[episodes.7]\nstatus = 'accepted'\n", ["episode 7", "unknown episode"]),
@@ -201,3 +203,48 @@ def test_a_post_saves_one_episode_and_a_stale_one_is_409(served):
         address, "POST", "/api/episode/1", token=review.token, body=post
     )  # stale digest
     assert status == 409 and review.edits_path.read_bytes() == before
+
+
+def test_an_edited_episode_reuses_what_its_edit_left_and_equals_a_fresh_run(
+    tmp_path, small_dataset, reference_store
+):
+    """Retargeting subtask 1 of episode 2 re-tracks that subtask only (subtask 0's grounding and the
+    targets of rows whose masks did not change are kept), and the episode's files are byte-identical to
+    a fresh run with the same edit and its own step cache."""
+    import json
+
+    store = copy_store(reference_store, tmp_path / "store")
+    before = store_files(store)
+    edits = tmp_path / "e.toml"
+    edits.write_text('version = 1\n[episodes.2]\ntarget.1 = "yellow dish"\n')
+    code, output = annotate(
+        str(small_dataset), "--out", str(store), "--preset", "tiny", "--edits", str(edits)
+    )
+    assert code == 0, output
+    assert (
+        "1 episode(s) recomputed" in output and "target of subtask 1 'green block' -> 'yellow dish'" in output
+    )
+    ran = json.loads((store / "annotate_summary.json").read_text())["edits"]["ran"]["2"]
+    after = store_files(store)
+    changed = [k for k in after if after[k] != before.get(k) and k.split("/")[0] in EPISODE_DIRS]
+    # Episode 2's files alone (its targets may come out the same: the tiny detector's masks need not move).
+    assert "subtasks/chunk-000/episode_000002.json" in changed and all("episode_000002" in k for k in changed)
+    fresh = tmp_path / "fresh"
+    code, output = annotate(
+        str(small_dataset),
+        "--out",
+        str(fresh),
+        "--preset",
+        "tiny",
+        "--episodes",
+        "2:3",
+        "--edits",
+        str(edits),
+    )
+    assert code == 0, output
+    record = json.loads((fresh / "annotate/chunk-000/episode_000002.json").read_text())
+    # The fresh run tracked both subtasks; the edited one re-tracked subtask 1 alone.
+    assert ran["segmenter"] < record["calls"]["segmenter"]
+    for kind in ("subtasks", "frames", "tokens"):
+        rel = next(k for k in after if k.startswith(kind + "/") and "episode_000002" in k)
+        assert (fresh / rel).read_bytes() == after[rel], rel
