@@ -16,7 +16,7 @@ PYTEST_ARGS ?=
 # pytest-xdist processes for `make test` (2: this project's reference machine has 2 cores; 0: in-process).
 TEST_WORKERS ?= 2
 
-.PHONY: help install test test-all lint format bench bench-real demo reproduce-libero clean
+.PHONY: help install install-calvin test test-all lint format bench bench-real demo reproduce-libero reproduce-calvin clean
 
 help:  ## list the targets
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  make %-18s %s\n", $$1, $$2}'
@@ -32,6 +32,12 @@ $(STAMP): pyproject.toml constraints.txt
 	@rm -f $(VENV)/.sam3d-installed-*; touch $@
 
 install: $(STAMP)  ## make the venv (Python 3.12) and install the package editable with the dev and libero extras
+
+# CALVIN's sources: a folder with calvin_env/ and calvin/calvin_models/ (default ../shared/vendor when it exists,
+# else their repositories at the pinned commits; docs/calvin.md).
+CALVIN_SRC ?=
+install-calvin: install  ## CALVIN's simulator and eval package into the venv (pybullet compiles once, ~11 min)
+	@VENV=$(VENV) CALVIN_SRC=$(CALVIN_SRC) bash reproduce/install_calvin.sh
 
 test: install  ## run the test suite (slow/gpu tiers skipped with a reason), on TEST_WORKERS processes
 	$(PY) -m pytest -q -n $(TEST_WORKERS) $(PYTEST_ARGS)
@@ -58,6 +64,9 @@ demo: install  ## annotate and train on the bundled sample with tiny models (a f
 
 reproduce-libero: install  ## the paper's LIBERO chain annotate -> train -> eval -> table (SMOKE=1: tiny, CPU, offline)
 	SMOKE=$(SMOKE) PY=$(PY) bash reproduce/libero.sh
+
+reproduce-calvin: install  ## the paper's CALVIN ABC->D chain (SMOKE=1: env D rollouts, tiny, CPU, offline)
+	SMOKE=$(SMOKE) PY=$(PY) bash reproduce/calvin.sh
 
 clean:  ## remove build outputs (not the venv)
 	rm -rf $(DEMO_DIR) .pytest_cache build *.egg-info

@@ -1,233 +1,219 @@
-"""`sam3d eval calvin`: CALVIN ABC->D with the official protocol (mees/calvin `evaluate_policy.py`).
+"""`sam3d eval calvin`: CALVIN ABC->D in CALVIN's own simulator, under the official protocol.
 
-1000 chains of 5 language subtasks from `get_sequences(1000)` (deterministic; the first 500 are exactly the
-"500 rollouts" the paper and ReconVLA report), each chain reset to its initial scene state, 360 env steps
-allowed per subtask, the chain stopping at its first failure; a subtask succeeds when CALVIN's task oracle
-sees it done. Metrics: success rate of completing >= k subtasks (k = 1..5) and the average length (their sum).
-
-CALVIN is not on PyPI. It needs the `calvin_env` simulator and the `calvin_agent` package of the CALVIN
-repository, whose evaluation utilities (the sequences, the initial scene states, the task oracle and the
-validation instructions) are used here as they are, so the protocol is exactly the official one. See the
-docs/eval.md ("CALVIN ABC->D") for the install.
+mees/calvin's `evaluate_policy.py`, with its own pieces (`calvin_setup.py`): the chains are the first
+`--chains` of `get_sequences(1000)`, run in that order (the first 500 are the "500 rollouts" the paper
+reports); each starts from `get_env_state_for_initial_condition` of its initial condition, 360 env steps are
+allowed per subtask, the chain stops at its first failure, and CALVIN's task oracle (`new_playtable_tasks.yaml`)
+judges each subtask on the start and current info; instructions come from `new_playtable_validation.yaml`.
+Metrics: the success rate of completing >= k subtasks (k = 1..5) and the average length (their sum), over the
+first 500 chains and over all. The env is env D made from `calvin_env`'s own configs, or, with `--dataset`, the
+one that dataset's `validation/.hydra/merged_config.yaml` describes. `--workers N` plays the chains in N
+simulator processes (`calvin_chains.py`); the per-chain results are those of one.
 """
 
 from __future__ import annotations
 
-import importlib.util
+import hashlib
 import json
+import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 
-from sam3d.errors import UnavailableError
 from sam3d.schemas.fileio import atomic_write
+from sam3d.train.eval import calvin_setup as cs
+from sam3d.train.eval.calvin_chains import CALVIN, EP_LEN, SEED, ChainJob, ChainResult
+from sam3d.train.eval.policy import CheckpointError, predict_chunk
 from sam3d.train.eval.results import calvin_summary, calvin_table
 
-EP_LEN = 360
-NUM_SEQUENCES = 1000
+NUM_SEQUENCES = cs.NUM_SEQUENCES
 N_COMPARE = 500
-
-INSTALL_HINT = (
-    "CALVIN is not on PyPI: clone it with its submodules (`git clone --recurse-submodules "
-    "https://github.com/mees/calvin`), run its `install.sh` in this environment (it installs `calvin_env` with "
-    "tacto, and `calvin_models`), and download the ABC->D split (`cd calvin/dataset && sh download_data.sh ABC`); "
-    "then `sam3d eval calvin --policy CKPT --dataset calvin/dataset/task_ABC_D`"
-)
-
-
-class CalvinUnavailable(UnavailableError, RuntimeError):
-    """CALVIN's simulator or evaluation package is not installed."""
-
-
-def require_calvin() -> None:
-    missing = [m for m in ("calvin_env", "calvin_agent") if importlib.util.find_spec(m) is None]
-    if missing:
-        raise CalvinUnavailable(f"{' and '.join(missing)} not installed; {INSTALL_HINT}")
+CAMERA_PREFIX = "observation.images."
+STATE_KEY = "observation.state"
+# robot_obs (15: tcp position, tcp euler angles, gripper width, 7 joints, gripper action) or its first 7.
+STATE_DIMS = (0, 7, 15)
+# Re-exported: the CLI and the tests import them from here.
+CalvinUnavailable, require_calvin = cs.CalvinUnavailable, cs.require_calvin
 
 
 @dataclass(frozen=True)
 class CalvinEvalConfig:
     policy: Path
-    dataset: Path
     out: Path
+    dataset: Path | None = None  # None: env D from calvin_env's configs
     chains: int = NUM_SEQUENCES
     ep_len: int = EP_LEN
     replan: int = 5
+    workers: int = 1  # simulator processes; the results do not depend on it (not in `settings`)
     device: str = "auto"
     label: str = "ours (this run)"
     progress: bool = True
 
 
-class Env(Protocol):
-    def reset(self, robot_obs: Any = None, scene_obs: Any = None) -> Any: ...
-    def get_obs(self) -> dict: ...
-    def get_info(self) -> dict: ...
-    def step(self, action: Any) -> tuple[dict, float, bool, dict]: ...
-
-
-class Policy(Protocol):
-    def reset(self) -> None: ...
-    def act(self, obs: dict, instruction: str) -> np.ndarray: ...
-
-
-def evaluate_chain(
-    env: Env,
-    policy: Policy,
-    oracle: Any,
-    initial_state: Any,
-    sequence: list[str],
-    annotations: Any,
-    state_for: Any,
-    ep_len: int = EP_LEN,
-) -> int:
-    """Number of subtasks of `sequence` completed in a row (0..5), as CALVIN's `evaluate_sequence`."""
-    robot_obs, scene_obs = state_for(initial_state)
-    env.reset(robot_obs=robot_obs, scene_obs=scene_obs)
-    done = 0
-    for subtask in sequence:
-        if not rollout_subtask(env, policy, oracle, subtask, annotations[subtask][0], ep_len):
-            break
-        done += 1
-    return done
-
-
-def rollout_subtask(
-    env: Env, policy: Policy, oracle: Any, subtask: str, instruction: str, ep_len: int
-) -> bool:
-    obs = env.get_obs()
-    policy.reset()
-    start_info = env.get_info()
-    for _ in range(ep_len):
-        obs, _, _, info = env.step(policy.act(obs, instruction))
-        if len(oracle.get_task_info_for_set(start_info, info, {subtask})) > 0:
-            return True
-    return False
+def check_features(input_features: dict[str, Any], cameras: tuple[str, ...]) -> tuple[list[str], int]:
+    """The policy's camera keys (each `observation.images.<CALVIN camera>`) and its state size (0, 7 or 15),
+    or a `CheckpointError` naming the keys that CALVIN cannot fill."""
+    env_keys = [CAMERA_PREFIX + c for c in cameras]
+    images = [k for k in input_features if k.startswith(CAMERA_PREFIX) and ".empty_camera_" not in k]
+    other = [k for k in input_features if not k.startswith(CAMERA_PREFIX) and k != STATE_KEY]
+    unknown = [k for k in images if k not in env_keys]
+    if not images or unknown or other:
+        bad = unknown + other
+        raise CheckpointError(
+            f"the policy's inputs {sorted(input_features)} do not match CALVIN's observations: "
+            + (f"{bad} have no counterpart; " if bad else "no camera input; ")
+            + f"CALVIN gives the cameras {env_keys} and {STATE_KEY} (robot_obs, 15-D, or its first 7)"
+        )
+    state = input_features.get(STATE_KEY)
+    dim = int(state.shape[0]) if state is not None else 0
+    if dim not in STATE_DIMS:
+        raise CheckpointError(
+            f"the policy's {STATE_KEY} is {dim}-D; CALVIN gives robot_obs (15-D) or its first 7 "
+            "(tcp position and euler angles, gripper width)"
+        )
+    return images, dim
 
 
 class CalvinRunner:
-    """A lerobot policy on CALVIN observations: `rgb_static` -> the policy's first camera, `rgb_gripper` -> its
-    second; state = `robot_obs` (15-D) or its 7-D end-effector pose + gripper width, whichever the policy was
-    trained with; the 7-D relative action's gripper is binarised to CALVIN's -1 (close) / +1 (open)."""
+    """A lerobot policy on CALVIN observations, batched over envs: camera `observation.images.rgb_static` gets
+    CALVIN's `rgb_static`, and so on by name; the state is `robot_obs` (or its first 7); the 7-D relative
+    action's gripper is binarised to CALVIN's -1 (close) / +1 (open). The flow noise of each query comes from
+    the chain's generator (`predict_chunk`)."""
 
-    def __init__(self, policy, preprocessor, postprocessor):
+    def __init__(
+        self, policy, preprocessor, postprocessor, cameras: tuple[str, ...] = ("rgb_static", "rgb_gripper")
+    ):
         self.policy, self.pre, self.post = policy, preprocessor, postprocessor
-        cfg = policy.config
-        self.cameras = [k for k in cfg.image_features if ".empty_camera_" not in k]
-        if not self.cameras:
-            raise ValueError("the policy has no camera inputs")
-        state = cfg.robot_state_feature
-        self.state_dim = state.shape[0] if state is not None else 0
-        if self.state_dim not in (0, 7, 15):
-            raise ValueError(
-                f"the policy's state is {self.state_dim}-D; CALVIN gives robot_obs (15) or its "
-                "7-D pose + gripper width"
-            )
+        self.cameras, self.state_dim = check_features(dict(policy.config.input_features), cameras)
 
-    def reset(self) -> None:
-        self.policy.reset()
-
-    def act(self, obs: dict, instruction: str) -> np.ndarray:
+    def act_chunks(
+        self, observations: list[dict[str, Any]], instructions: list[str], rngs: list[np.random.Generator]
+    ) -> list[np.ndarray]:
         import torch
 
         batch: dict[str, Any] = {}
-        for key, name in zip(self.cameras, ("rgb_static", "rgb_gripper"), strict=False):
-            img = (
-                torch.from_numpy(np.ascontiguousarray(obs["rgb_obs"][name])).permute(2, 0, 1).float() / 255.0
-            )
-            batch[key] = img[None]
-        robot = np.asarray(obs["robot_obs"], dtype=np.float32)
+        for key in self.cameras:
+            name = key.removeprefix(CAMERA_PREFIX)
+            img = np.stack([o["rgb_obs"][name] for o in observations])
+            batch[key] = torch.from_numpy(img).permute(0, 3, 1, 2).float() / 255.0
         if self.state_dim:
-            state = robot if self.state_dim == 15 else robot[[0, 1, 2, 3, 4, 5, 6]]
-            batch["observation.state"] = torch.from_numpy(state)[None]
-        batch["task"] = [instruction]
-        with torch.inference_mode():
-            action = self.post(self.policy.select_action(self.pre(batch)))
-        a = action.detach().float().cpu().numpy().reshape(-1)[:7].copy()
-        a[6] = 1.0 if a[6] > 0 else -1.0
-        return a
+            state = np.stack([o["robot_obs"][: self.state_dim] for o in observations]).astype(np.float32)
+            batch[STATE_KEY] = torch.from_numpy(state)
+        batch["task"] = list(instructions)
+        actions = self.post(predict_chunk(self.policy, self.pre(batch), rngs))
+        a = actions.detach().float().cpu().numpy().copy()
+        if a.shape[-1] < 7:
+            raise CheckpointError(f"the policy outputs {a.shape[-1]}-D actions; CALVIN needs 7")
+        a = a[..., :7]
+        a[..., 6] = np.where(a[..., 6] > 0, 1.0, -1.0)
+        return list(a)
 
 
-def load_protocol():
-    """CALVIN's own evaluation pieces: (sequences, initial-state function, task oracle, instructions)."""
-    require_calvin()
-    import calvin_agent
-    import hydra
-    from calvin_agent.evaluation.multistep_sequences import get_sequences
-    from calvin_agent.evaluation.utils import get_env_state_for_initial_condition
-    from omegaconf import OmegaConf
-
-    conf = Path(calvin_agent.__file__).resolve().parents[1] / "conf"
-    oracle = hydra.utils.instantiate(
-        OmegaConf.load(conf / "callbacks/rollout/tasks/new_playtable_tasks.yaml")
-    )
-    annotations = OmegaConf.load(conf / "annotations/new_playtable_validation.yaml")
-    return get_sequences(NUM_SEQUENCES), get_env_state_for_initial_condition, oracle, annotations
+def chain_jobs(cfg: CalvinEvalConfig, protocol: cs.Protocol) -> list[ChainJob]:
+    seqs = cs.official_sequences(cfg.chains)
+    dataset = str(Path(cfg.dataset).resolve()) if cfg.dataset else None
+    return [
+        ChainJob(i, state, seq, tuple(protocol.instruction(t) for t in seq), cfg.ep_len, dataset, SEED)
+        for i, (state, seq) in enumerate(seqs)
+    ]
 
 
-def run(cfg: CalvinEvalConfig) -> dict[str, Any]:
-    require_calvin()
-    if not (cfg.dataset / "validation").is_dir():
-        raise FileNotFoundError(f"{cfg.dataset}: no validation/ folder; pass the task_ABC_D dataset folder")
-    from calvin_env.envs.play_table_env import get_env
-
-    from sam3d import console
-    from sam3d.train.eval.policy import load_policy
-
-    sequences, state_for, oracle, annotations = load_protocol()
-    policy = CalvinRunner(*load_policy(cfg.policy, cfg.device, n_action_steps=cfg.replan))
-    env = get_env(cfg.dataset / "validation", show_gui=False)
-    cfg.out.mkdir(parents=True, exist_ok=True)
-    settings = {
-        "policy": str(cfg.policy.resolve()),
-        "dataset": str(cfg.dataset.resolve()),
+def settings(cfg: CalvinEvalConfig, env_origin: str) -> dict[str, Any]:
+    """What makes two runs comparable (a rerun resumes `chains.jsonl` only under the same settings)."""
+    _, seq_key = cs.sequences_cache()
+    return {
+        "policy": str(Path(cfg.policy).resolve()),
+        "env": env_origin,
         "ep_len": cfg.ep_len,
         "replan": cfg.replan,
+        "seed": SEED,
+        "sequences": f"calvin_agent get_sequences({NUM_SEQUENCES}), multistep_sequences.py sha256 {seq_key[:16]}",
+        "calvin_env_commit": cs.CALVIN_ENV_COMMIT,
+        "calvin_commit": cs.CALVIN_COMMIT,
     }
-    # A rerun resumes the chains in `chains.jsonl` only under the same settings (no mixing of two protocols).
+
+
+def read_journal(path: Path) -> dict[int, dict[str, Any]]:
+    done: dict[int, dict[str, Any]] = {}
+    if path.exists():
+        for line in path.read_text().splitlines():
+            try:
+                rec = json.loads(line)
+            except json.JSONDecodeError:
+                continue  # a line cut off by a kill: that chain reruns
+            done[int(rec["chain"])] = rec
+    return done
+
+
+def run(cfg: CalvinEvalConfig, policy: Any = None) -> dict[str, Any]:
+    """Evaluate; `policy` (anything with `act_chunks`) replaces the checkpoint's policy (tests, benchmarks)."""
+    from sam3d import console
+    from sam3d.train.eval.libero_workers import run_episodes
+
+    cs.require_calvin()
+    env_cfg, env_origin = cs.env_config(cfg.dataset)
+    cameras = tuple(f"rgb_{name}" for name in env_cfg.env.cameras)
+    if policy is None:
+        from sam3d.train.eval.policy import load_policy
+
+        policy = CalvinRunner(
+            *load_policy(cfg.policy, cfg.device, n_action_steps=cfg.replan), cameras=cameras
+        )
+    protocol = cs.load_protocol()
+    jobs = chain_jobs(cfg, protocol)
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    run_settings = settings(cfg, env_origin)
     settings_file = cfg.out / "settings.json"
-    if settings_file.exists() and json.loads(settings_file.read_text()) != settings:
+    if settings_file.exists() and json.loads(settings_file.read_text()) != run_settings:
         raise ValueError(
             f"{settings_file}: an evaluation with other settings is already in {cfg.out}; use another --out"
         )
-    atomic_write(settings_file, json.dumps(settings, indent=1) + "\n")
+    atomic_write(settings_file, json.dumps(run_settings, indent=1) + "\n")
     journal = cfg.out / "chains.jsonl"
-    done: dict[int, int] = {}
-    if journal.exists():
-        for line in journal.read_text().splitlines():
-            if line.strip():
-                try:
-                    rec = json.loads(line)
-                except json.JSONDecodeError:
-                    continue  # a line cut off by a kill: that chain reruns
-                done[rec["chain"]] = rec["completed"]
-    resumed = len([c for c in done if c < cfg.chains])
+    done = read_journal(journal)
+    for rec in done.values():  # the journal must be of these chains (the same official sequences)
+        if rec["chain"] < len(jobs) and tuple(rec["sequence"]) != jobs[rec["chain"]].sequence:
+            raise ValueError(
+                f"{journal}: chain {rec['chain']} is not get_sequences' chain; use another --out"
+            )
+    pending = [j for j in jobs if j.chain not in done]
+    finished: dict[int, ChainResult] = {}
+    t0 = time.monotonic()
     with (
         console.progress(
-            "CALVIN ABC->D", total=cfg.chains, unit="chain", initial=resumed, enabled=cfg.progress
+            "CALVIN ABC->D",
+            total=len(jobs),
+            unit="chain",
+            initial=len(jobs) - len(pending),
+            enabled=cfg.progress,
         ) as bar,
         open(journal, "a") as log,
     ):
-        for i, (initial_state, sequence) in enumerate(sequences[: cfg.chains]):
-            if i in done:
-                continue
-            n = evaluate_chain(
-                env, policy, oracle, initial_state, list(sequence), annotations, state_for, cfg.ep_len
-            )
-            done[i] = n
-            log.write(json.dumps({"chain": i, "sequence": list(sequence), "completed": n}) + "\n")
-            log.flush()
+        order = iter([j.chain for j in pending])
+        next_chain = [next(order, None)]
+
+        def on_done(res: ChainResult, span: tuple[float, float, float]) -> None:
+            # Lines go out in chain order (a chain that finishes early waits for those before it).
+            finished[res.chain] = res
+            while next_chain[0] is not None and next_chain[0] in finished:
+                r = finished.pop(next_chain[0])
+                log.write(json.dumps(r.record()) + "\n")
+                log.flush()
+                done[r.chain] = r.record()
+                next_chain[0] = next(order, None)
             bar.advance()
-            bar.update(status=f"average length {sum(done.values()) / len(done):.2f}")
-    lengths = [done[i] for i in range(cfg.chains)]
+            lengths = [d["completed"] for d in done.values()]
+            if lengths:
+                bar.update(status=f"average length {sum(lengths) / len(lengths):.2f}")
+
+        run_episodes(pending, policy, cfg.workers, on_done=on_done, simulator=CALVIN)
+    lengths = [done[j.chain]["completed"] for j in jobs]
     results = calvin_summary(lengths, N_COMPARE) | {
-        "settings": {
-            "policy": str(cfg.policy),
-            "ep_len": cfg.ep_len,
-            "chains": cfg.chains,
-            "replan": cfg.replan,
-        }
+        "settings": run_settings | {"chains": len(jobs), "workers": cfg.workers},
+        "seconds": round(time.monotonic() - t0, 1),
+        "chains_sha256": hashlib.sha256(journal.read_bytes()).hexdigest(),
     }
     atomic_write(cfg.out / "results.json", json.dumps(results, indent=1) + "\n")
     atomic_write(cfg.out / "table.md", calvin_table(results, cfg.label, N_COMPARE))

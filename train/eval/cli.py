@@ -123,11 +123,14 @@ def calvin_cmd(
     policy: Path = typer.Option(
         ..., "--policy", help="Policy checkpoint folder trained on CALVIN ABC (lerobot format)."
     ),
-    dataset: Path = typer.Option(
-        ..., "--dataset", help="CALVIN task_ABC_D folder (its validation/ holds the env D scene config)."
+    dataset: Path | None = typer.Option(
+        None,
+        "--dataset",
+        help="A CALVIN dataset folder (e.g. task_ABC_D) whose validation/.hydra/merged_config.yaml makes the "
+        "env; default: env D from calvin_env's own configs (the same env, no dataset needed).",
     ),
     out: Path = typer.Option(
-        Path("eval_calvin"), "--out", help="Output folder: results.json, table.md, chains.jsonl."
+        Path("eval_calvin"), "--out", help="Output folder: results.json, table.md, chains.jsonl (resumable)."
     ),
     chains: int = typer.Option(
         CalvinEvalConfig.chains,
@@ -142,13 +145,21 @@ def calvin_cmd(
     replan: int = typer.Option(
         CalvinEvalConfig.replan, "--replan", min=1, help="Actions executed from each predicted chunk."
     ),
+    workers: int = typer.Option(
+        CalvinEvalConfig.workers,
+        "--workers",
+        min=1,
+        help="Simulator processes, each with its own env D; the policy is batched over them. The per-chain "
+        "results are those of --workers 1.",
+    ),
     device: Device = CalvinEvalConfig.device,
     label: Label = CalvinEvalConfig.label,
 ) -> None:
-    """CALVIN ABC->D under the official protocol (needs calvin_env).
+    """CALVIN ABC->D in CALVIN's simulator under the official protocol (make install-calvin).
 
-    1000 chains of 5 language subtasks in env D (CALVIN's own sequences), 360 steps per subtask, a chain
-    stopping at its first failure; success at 1..5 and average length, over all chains and the first 500.
+    The chains of get_sequences(1000) in order, 5 language subtasks each, in env D; 360 steps per subtask, a
+    chain stopping at its first failure, CALVIN's task oracle judging; success at 1..5 and average length,
+    over the first 500 chains and all. Writes results.json, table.md and chains.jsonl (resumable).
     """
     options = dict(locals())  # every parameter, named as the config field it sets
     from sam3d.train.eval import calvin

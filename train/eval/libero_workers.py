@@ -9,7 +9,8 @@ hands out the episodes and, each time some workers wait for actions, queries the
 (lerobot's vectorised eval batches its envs the same way; openpi runs a policy server for several clients).
 An episode's outcome depends only on the episode: the env is reset to the trial's fixed initial state with the
 same seed, and the policy's flow noise comes from a generator seeded by the trial (`episode_rng`), so N
-workers give the results of one.
+workers give the results of one. The pool itself is simulator-neutral: a `Simulator` names the functions a
+worker runs (make the env, play a job, seed its noise); CALVIN's chains (`calvin_chains.py`) use it too.
 """
 
 from __future__ import annotations
@@ -58,6 +59,9 @@ class Job:
 
     def env_key(self) -> tuple[str, int, int, int]:
         return (self.suite, self.task_id, self.max_steps, self.resolution)
+
+    def label(self) -> str:
+        return f"{self.suite} task {self.task_id} trial {self.init_state}"
 
 
 def episode_rng(job: Job) -> np.random.Generator:
@@ -111,6 +115,25 @@ def _make_env(job: Job) -> Any:
     le.import_simulator()  # its modules are frozen with the rest of what exists before the env
     collect_once_then_freeze()
     return le.make_task_env(job.suite, job.task_id, job.resolution, episode_length=job.max_steps)
+
+
+@dataclass(frozen=True)
+class Simulator:
+    """What a worker process does with a job (module-level functions: they travel to spawned processes).
+    A job has `env_key()` (a worker remakes its env when it changes) and `label()` (for error messages)."""
+
+    name: str
+    make_env: Callable[[Any], Any]  # job -> env
+    play: Callable[[Any, Any], Generator[dict[str, Any], np.ndarray, Any]]  # (env, job) -> as play_episode
+    rng: Callable[[Any], np.random.Generator]  # job -> the policy noise of that job
+    instruction: Callable[[Any, dict[str, Any]], str]  # (job, observation) -> the instruction for the policy
+
+
+def _job_instruction(job: Job, obs: dict[str, Any]) -> str:
+    return job.instruction
+
+
+LIBERO = Simulator("LIBERO", _make_env, play_episode, episode_rng, _job_instruction)
 
 
 def collect_once_then_freeze() -> None:
@@ -174,11 +197,12 @@ def worker_environment(workers: int) -> dict[str, str]:
 class ProcessWorker:
     """One spawned process that owns one env (remade when the task changes)."""
 
-    def __init__(self, ctx, index: int, workers: int) -> None:
-        self.index = index
+    def __init__(self, ctx, index: int, workers: int, simulator: Simulator = LIBERO) -> None:
+        self.index, self.simulator = index, simulator
         self.conn, child = ctx.Pipe()
         # spawn, not fork: the main process holds torch's thread pools and possibly a CUDA context.
-        self.proc = ctx.Process(target=_serve, args=(child,), name=f"libero-worker-{index}", daemon=True)
+        name = f"{simulator.name.lower()}-worker-{index}"
+        self.proc = ctx.Process(target=_serve, args=(child, simulator), name=name, daemon=True)
         added = worker_environment(workers)
         os.environ.update(added)
         try:
@@ -188,9 +212,9 @@ class ProcessWorker:
                 os.environ.pop(var, None)
         child.close()
         self.key: tuple | None = None
-        self.job: Job | None = None
+        self.job: Any = None
 
-    def start(self, job: Job) -> None:
+    def start(self, job: Any) -> None:
         self.job, self.key = job, job.env_key()
         self.conn.send(("episode", job))
 
@@ -203,10 +227,13 @@ class ProcessWorker:
         except EOFError:
             self.proc.join(5)
             raise RuntimeError(
-                f"LIBERO worker {self.index} died (exit code {self.proc.exitcode}) during {_job_name(self.job)}"
+                f"{self.simulator.name} worker {self.index} died (exit code {self.proc.exitcode}) during "
+                f"{_job_name(self.job)}"
             ) from None
         if message[0] == "error":
-            raise RuntimeError(f"LIBERO worker {self.index} failed on {_job_name(self.job)}:\n{message[1]}")
+            raise RuntimeError(
+                f"{self.simulator.name} worker {self.index} failed on {_job_name(self.job)}:\n{message[1]}"
+            )
         return message
 
     def close(self) -> None:
@@ -220,11 +247,11 @@ class ProcessWorker:
         self.conn.close()
 
 
-def _job_name(job: Job | None) -> str:
-    return "start-up" if job is None else f"{job.suite} task {job.task_id} trial {job.init_state}"
+def _job_name(job: Any) -> str:
+    return "start-up" if job is None else job.label()
 
 
-def _serve(conn) -> None:
+def _serve(conn, simulator: Simulator = LIBERO) -> None:
     """A worker process: play the episodes it is sent, asking for actions over `conn`."""
     env, key = None, None
     try:
@@ -235,9 +262,9 @@ def _serve(conn) -> None:
             if job.env_key() != key:
                 if env is not None:
                     env.close()
-                env, key = _make_env(job), job.env_key()
+                env, key = simulator.make_env(job), job.env_key()
             t0 = time.monotonic()
-            episode, actions, t1 = play_episode(env, job), None, None
+            episode, actions, t1 = simulator.play(env, job), None, None
             while True:
                 try:
                     obs = next(episode) if actions is None else episode.send(actions)
@@ -259,7 +286,7 @@ def _serve(conn) -> None:
             env.close()
 
 
-def _next_job(pending: list[Job], key: tuple | None) -> Job:
+def _next_job(pending: list[Any], key: tuple | None) -> Any:
     """The first pending episode of the task whose env the worker already has, else the first one."""
     for i, job in enumerate(pending):
         if job.env_key() == key:
@@ -268,13 +295,14 @@ def _next_job(pending: list[Job], key: tuple | None) -> Job:
 
 
 def run_episodes(
-    jobs: list[Job],
+    jobs: list[Any],
     policy: Policy,
     workers: int,
-    on_start: Callable[[Job], None] = lambda job: None,
-    on_done: Callable[[EpisodeResult, tuple[float, float, float]], None] = lambda result, span: None,
+    on_start: Callable[[Any], None] = lambda job: None,
+    on_done: Callable[[Any, tuple[float, float, float]], None] = lambda result, span: None,
+    simulator: Simulator = LIBERO,
 ) -> None:
-    """Play `jobs` on `workers` envs. `on_done(result, (start, reset_done, end))` runs in this process for
+    """Play `jobs` (LIBERO's `Job`s unless `simulator` says otherwise) on `workers` envs. `on_done(result, (start, reset_done, end))` runs in this process for
     each finished episode, in the order they finish (monotonic-clock times, shared by the processes: the
     reset's start and end, the last step's end)."""
     pending = list(jobs)
@@ -286,12 +314,12 @@ def run_episodes(
     busy: list[ProcessWorker] = []
     try:
         n = min(workers, len(pending))
-        pool = [ProcessWorker(ctx, i, n) for i in range(n)]
+        pool = [ProcessWorker(ctx, i, n, simulator) for i in range(n)]
         while pending or busy:
             for w in pool:
                 if w not in busy and pending:
                     job = _next_job(pending, w.key)
-                    rngs[id(w)] = episode_rng(job)
+                    rngs[id(w)] = simulator.rng(job)
                     on_start(job)
                     w.start(job)
                     busy.append(w)
@@ -309,7 +337,7 @@ def run_episodes(
                 # One policy query for every env that waits now (the others are mid-chunk or resetting).
                 chunks = policy.act_chunks(
                     [obs for _, obs in waiting],
-                    [w.job.instruction for w, _ in waiting],
+                    [simulator.instruction(w.job, obs) for w, obs in waiting],
                     [rngs[id(w)] for w, _ in waiting],
                 )
                 for (w, _), chunk in zip(waiting, chunks, strict=True):

@@ -159,20 +159,11 @@ class LerobotRunner:
         self, observations: list[dict[str, Any]], instructions: list[str], rngs: list[np.random.Generator]
     ) -> list[np.ndarray]:
         """One query for B envs -> B arrays (n_action_steps, 7) of actions to execute in order."""
-        import torch
         from lerobot.envs.utils import preprocess_observation
 
-        cfg = self.policy.config
         batch = preprocess_observation(_stacked(observations))
         batch["task"] = list(instructions)
-        batch = self.pre(self.env_pre(batch))
-        noise = np.stack(
-            [r.standard_normal((cfg.chunk_size, cfg.max_action_dim), dtype=np.float32) for r in rngs]
-        )
-        device = next(self.policy.parameters()).device
-        with torch.inference_mode():
-            chunk = self.policy.predict_action_chunk(batch, noise=torch.from_numpy(noise).to(device))
-        chunk = chunk[:, : cfg.n_action_steps]
+        chunk = predict_chunk(self.policy, self.pre(self.env_pre(batch)), rngs)
         actions = self.env_post({"action": self.post(chunk)})["action"]
         a = actions.detach().float().cpu().numpy()
         if a.shape[-1] < self.action_dim:
@@ -180,6 +171,21 @@ class LerobotRunner:
                 f"the policy outputs {a.shape[-1]}-D actions; LIBERO needs {self.action_dim}"
             )
         return [row[:, : self.action_dim] for row in a]
+
+
+def predict_chunk(policy, batch: dict[str, Any], rngs: list[np.random.Generator]):
+    """B preprocessed observations -> (B, n_action_steps, action_dim) normalised actions, the flow noise of
+    row b drawn from `rngs[b]`."""
+    import torch
+
+    cfg = policy.config
+    noise = np.stack(
+        [r.standard_normal((cfg.chunk_size, cfg.max_action_dim), dtype=np.float32) for r in rngs]
+    )
+    device = next(policy.parameters()).device
+    with torch.inference_mode():
+        chunk = policy.predict_action_chunk(batch, noise=torch.from_numpy(noise).to(device))
+    return chunk[:, : cfg.n_action_steps]
 
 
 def _stacked(observations: list[Any]) -> Any:
