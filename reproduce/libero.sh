@@ -2,7 +2,8 @@
 # `make reproduce-libero [SMOKE=1]`: the paper's LIBERO chain, annotate -> train -> eval -> table.
 #
 # SMOKE=1: the same chain on a CPU with tiny random-weight models and no network, on a small LIBERO-format
-# dataset made here by rolling out LIBERO's own simulator (real scenes and instructions, a scripted policy).
+# dataset made here in LIBERO's own simulator by a scripted expert that does the tasks (real grasps,
+# releases and stages; docs/eval-annotate.md).
 # Without SMOKE: the real run (prerequisites printed below). Both resume where a killed run stopped.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -21,16 +22,16 @@ MSG
   export HF_HUB_OFFLINE=1 MUJOCO_GL=${MUJOCO_GL:-egl}
   rm -rf "$OUT"   # a smoke run always starts from scratch (minutes)
   mkdir -p "$OUT"
-  step "1/5 dataset: scripted rollouts of libero_spatial tasks 0 and 1 in LIBERO's simulator (LeRobot v3)"
-  "$PY" -m sam3d.train.eval.libero_rollouts "$OUT/dataset" --suite libero_spatial --tasks 0 1 --episodes 2 --steps 16
+  step "1/5 dataset: the scripted expert doing libero_object tasks 0 and 1 in LIBERO's simulator (LeRobot v3)"
+  "$PY" -m sam3d.train.eval.libero_expert_episodes "$OUT/dataset" --suite object --tasks 0 1 --episodes 1
   step "2/5 annotate (tiny preset: rules for subtasks, tiny Grounding DINO / SAM2 / SAM 3D teacher)"
   "${SAM3D[@]}" annotate "$OUT/dataset" --out "$OUT/store" --preset tiny
   step "3/5 train (tiny preset)"
   "${SAM3D[@]}" train --cache "$OUT/store" --out "$OUT/run" --preset tiny
   step "4/5 export a plain lerobot pi0 checkpoint (projector dropped)"
   "${SAM3D[@]}" export "$OUT/run" --out "$OUT/policy"
-  step "5/5 eval in LIBERO: libero_spatial tasks 0,1, 1 trial each, 20 policy steps (not the protocol)"
-  "${SAM3D[@]}" eval libero --policy "$OUT/policy" --suite spatial --tasks 0,1 --trials 1 --max-steps 20 \
+  step "5/5 eval in LIBERO: libero_object tasks 0,1, 1 trial each, 20 policy steps (not the protocol)"
+  "${SAM3D[@]}" eval libero --policy "$OUT/policy" --suite object --tasks 0,1 --trials 1 --max-steps 20 \
     --videos 1 --device cpu --out "$OUT/eval"
 else
   OUT=${REPRO_DIR:-runs/reproduce-libero}

@@ -1,6 +1,7 @@
 """`sam3d eval annotate`'s options (registered on `sam3d eval` in `train/eval/cli.py`); the work is in
-`annotate_eval.run`. Exit codes: 0 done; 2 bad input; 4 the simulator is not installed (LIBERO, CALVIN);
-a failed `sam3d annotate` passes its exit code on.
+`annotate_eval.run`. Exit codes: 0 done; 1 `--suite calvin` with CALVIN installed (not implemented yet);
+2 bad input; 4 the simulator is not installed (LIBERO, CALVIN); a failed `sam3d annotate` passes its exit
+code on.
 """
 
 from __future__ import annotations
@@ -64,6 +65,18 @@ def annotate_cmd(
     grounding: str = typer.Option(
         "models", "--grounding", help="models (detector + SAM2) or oracle (the simulator's true masks)."
     ),
+    teacher: str | None = typer.Option(
+        None, "--teacher", help="`sam3d annotate --teacher`: the converted SAM 3D teacher folder."
+    ),
+    detector: str | None = typer.Option(
+        None, "--detector", help="`sam3d annotate --detector`: hub id or folder."
+    ),
+    segmenter: str | None = typer.Option(
+        None, "--segmenter", help="`sam3d annotate --segmenter`: hub id or folder."
+    ),
+    device: str | None = typer.Option(
+        None, "--device", help="`sam3d annotate --device`: auto, cpu, cuda, cuda:N."
+    ),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the progress display."),
 ) -> None:
     """Score stage one against the simulator's truth on expert episodes.
@@ -84,13 +97,13 @@ def annotate_cmd(
         raise fail(f"--variants {variants!r}: choose from {', '.join(VARIANTS)}")
     with user_errors(ValueError, FileNotFoundError):
         if suite == "calvin":
-            from sam3d.train.eval.calvin import require_calvin
+            from sam3d.train.eval.calvin_setup import require_calvin
 
-            require_calvin()
+            require_calvin()  # not installed: exit 4, saying how to install it
             raise fail(
-                "--suite calvin: calvin_env is installed, but scoring CALVIN episodes is not implemented "
-                "yet (docs/eval-annotate.md)",
-                code=4,
+                "--suite calvin: calvin_env is installed, but scoring CALVIN episodes against its truth is "
+                "not implemented yet (docs/eval-annotate.md#calvin)",
+                code=1,
             )
         from sam3d.train.eval import libero_env as le
 
@@ -104,7 +117,18 @@ def annotate_cmd(
             dataset=dataset,
             preset=preset,
             grounding=grounding,
-            annotate_args=tuple(ctx.args),
+            annotate_args=tuple(
+                arg
+                for flag, value in (
+                    ("--teacher", teacher),
+                    ("--detector", detector),
+                    ("--segmenter", segmenter),
+                    ("--device", device),
+                )
+                if value is not None
+                for arg in (flag, value)
+            )
+            + tuple(ctx.args),
             progress=progress,
         )
         results = run(cfg)

@@ -115,7 +115,9 @@ def _success(inner: Any, stages: list[Stage]) -> bool:
     return all(bool(inner._eval_predicate([goal.get((s.obj, s.goal), "on"), s.obj, s.goal])) for s in picks)
 
 
-def run_expert(env: Any, obs: dict, planned: Planned, seed: int, on_frame=None) -> tuple[ContactLog, bool]:
+def run_expert(
+    env: Any, obs: dict, planned: Planned, seed: int, on_frame=None, max_steps: int = MAX_EXPERT_STEPS
+) -> tuple[ContactLog, bool]:
     """Run the expert from the env's current state (`obs`, as the reset returned it). `on_frame(obs,
     action)` is called before each step with the observation the action is taken from; without it the
     cameras are not rendered. The contact log has one entry per frame, of the state the frame shows.
@@ -124,7 +126,7 @@ def run_expert(env: Any, obs: dict, planned: Planned, seed: int, on_frame=None) 
     pressable = [s.obj for s in planned.stages if s.kind == "press"]
     log = ContactLog(inner, [s.obj for s in planned.stages if s.kind == "pick"], pressable)
     for steps, action in enumerate(Expert(Scene(inner), planned.stages, seed).actions()):
-        if steps >= MAX_EXPERT_STEPS:
+        if steps >= max_steps:
             break
         log.record()
         log.states.append(le.robot_state(obs))
@@ -145,7 +147,7 @@ class EpisodeReport:
     frames: int
 
 
-def _record(ds: Any, env: Any, obs: dict, planned: Planned, seed: int) -> tuple:
+def _record(ds: Any, env: Any, obs: dict, planned: Planned, seed: int, max_steps: int) -> tuple:
     """One rendered expert episode into the dataset `ds` (not saved yet). -> (contact log, success,
     {camera feature key: `T H W` labels})."""
     objects = list(planned.phrases)
@@ -166,7 +168,7 @@ def _record(ds: Any, env: Any, obs: dict, planned: Planned, seed: int) -> tuple:
             labels[key].append(seg.labels(cam, objects))
 
     try:
-        log, ok = run_expert(env, obs, planned, seed, frame)
+        log, ok = run_expert(env, obs, planned, seed, frame, max_steps)
     finally:
         seg.close()
     return log, ok, {k: np.stack(v) for k, v in labels.items()}
@@ -181,10 +183,12 @@ def write_expert_dataset(
     seed: int = 0,
     repo_id: str = "sam3d/libero-expert",
     progress: bool = True,
+    max_steps: int = MAX_EXPERT_STEPS,
 ) -> list[EpisodeReport]:
     """Expert episodes (trial i from fixed initial state i, each variant that applies) of `suite`'s
     pick-and-place tasks as a LeRobot v3 dataset at `root` (must not exist), with `sim_truth/` beside
-    them. Tasks that are not pick-and-place are skipped. -> one report per episode written."""
+    them. Tasks that are not pick-and-place are skipped; an episode stops after `max_steps` frames (a
+    short one for tests). -> one report per episode written."""
     le.prepare_libero()
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -219,7 +223,7 @@ def write_expert_dataset(
                             bar.advance()
                             continue
                         seed_ = seed * 1000 + tid * 10 + ep
-                        log, ok, labels = _record(ds, env, obs, planned, seed_)
+                        log, ok, labels = _record(ds, env, obs, planned, seed_, max_steps)
                         episode_index = ds.meta.total_episodes
                         ds.save_episode()
                         length = len(log.held)

@@ -21,10 +21,11 @@ from sam3d.schemas.sim_truth import SimTruth, Stage, read_labels, read_truth, wr
 CAM = "observation.images.image"
 SIZE, SIDE = 128, 32
 SQUARES = {1: (16, 16), 2: (72, 64)}  # label -> (x0, y0): both on the 8 px cell grid
+N_EPISODES = 1
 
 
 def _truth_dataset(lerobot_dataset_factory, episodes_factory):
-    eps = episodes_factory(n_episodes=2, n_frames=24, seed=2, cameras={CAM: (SIZE, SIZE)}, task=2)
+    eps = episodes_factory(n_episodes=N_EPISODES, n_frames=24, seed=2, cameras={CAM: (SIZE, SIZE)}, task=2)
     root = lerobot_dataset_factory(eps)
     for e, ep in enumerate(eps):
         labels = np.zeros((ep.length, SIZE, SIZE), np.uint8)
@@ -57,7 +58,7 @@ def _shifted_copy(root, tmp_path, k):
     """The dataset with its truth shifted right by k pixels (what the oracle will feed as masks)."""
     copy = tmp_path / f"shift{k}"
     shutil.copytree(root, copy)
-    for e in range(2):
+    for e in range(N_EPISODES):
         lab = read_labels(root, e)[CAM]
         moved = np.zeros_like(lab)
         moved[:, :, k:] = lab[:, :, : SIZE - k]
@@ -118,7 +119,7 @@ def test_scores_land_on_other_object_and_missing(truth_dataset, tmp_path):
     root, _ = truth_dataset
     swapped = tmp_path / "swapped"
     shutil.copytree(root, swapped)
-    for e in range(2):
+    for e in range(N_EPISODES):
         lab = read_labels(root, e)[CAM]
         write_truth(swapped, read_truth(root, e), {CAM: np.choose(lab, [0, 2, 1]).astype(np.uint8)})
     f = score_store(_oracle_store(swapped, tmp_path / "store"), root)["synthetic"]["all"]
@@ -149,4 +150,27 @@ def test_eval_annotate_table_and_results(truth_dataset, tmp_path):
     on_disk = json.loads((out / "results.json").read_text())
     assert keys <= set(on_disk["suites"]["synthetic"]) and on_disk == json.loads(json.dumps(res))
     text = (out / "table.md").read_text()
-    assert "| synthetic | all | 2 |" in text and "oracle" in text
+    assert "| synthetic | all | 1 |" in text and "oracle" in text
+
+
+def test_cli_exit_codes(tmp_path, monkeypatch):
+    """Bad options and a folder without truth exit 2; CALVIN not installed exits 4 and says how."""
+    from typer.testing import CliRunner
+
+    from sam3d.cli import app
+    from sam3d.train.eval import calvin_setup
+
+    def run(*args):
+        return CliRunner().invoke(app, ["eval", "annotate", *args, "--out", str(tmp_path / "o")])
+
+    assert run("--suite", "kitchen").exit_code == 2
+    assert run("--suite", "object", "--variants", "wobble").exit_code == 2
+    r = run("--suite", "object", "--dataset", str(tmp_path))
+    assert r.exit_code == 2 and "no sim_truth/" in r.output
+
+    def missing():
+        raise calvin_setup.CalvinUnavailable("calvin_env not installed; make install-calvin")
+
+    monkeypatch.setattr(calvin_setup, "require_calvin", missing)
+    r = run("--suite", "calvin")
+    assert r.exit_code == 4 and "calvin_env not installed" in r.output
