@@ -57,8 +57,13 @@ def test_exported_schema_validates_a_sample_manifest(tmp_path):
 
 
 def test_manifest_rejects_inconsistent_fields():
-    with pytest.raises(ValueError, match="observation.images"):
-        _manifest(cameras=["front"])
+    # Any dataset feature key is a camera key (openpi's `image`, pusht's `observation.image`); not an
+    # empty one, nor a repeat.
+    assert _manifest(cameras=["image", "wrist_image"]).cameras == ["image", "wrist_image"]
+    with pytest.raises(ValueError, match="dataset feature keys"):
+        _manifest(cameras=[""])
+    with pytest.raises(ValueError, match="duplicate"):
+        _manifest(cameras=["image", "image"])
     with pytest.raises(ValueError, match="sorted"):
         _manifest(episodes=[1, 0])
     with pytest.raises(ValueError, match="does not follow"):

@@ -8,7 +8,7 @@ import pytest
 
 from sam3d.annotate.ingest import Source, open_source
 from sam3d.annotate.ingest.base import IngestError
-from sam3d.annotate.ingest.lerobot import CONVERTER, LeRobotSource, _language_spans
+from sam3d.annotate.ingest.lerobot import LeRobotSource, _language_spans
 
 
 def _lerobot_frame(ds, index, key):
@@ -67,7 +67,7 @@ def test_real_so101_sample_every_frame(shared_samples):
         np.testing.assert_array_equal(state3[t], ds[start + t]["observation.state"].numpy())
 
 
-def test_v2_dataset_names_the_converter(tmp_path, lerobot_dataset_root):
+def test_v2_dataset_names_the_convert_command(tmp_path, lerobot_dataset_root):
     root = tmp_path / "old"
     shutil.copytree(lerobot_dataset_root / "meta", root / "meta")
     info = json.loads((root / "meta" / "info.json").read_text())
@@ -75,8 +75,8 @@ def test_v2_dataset_names_the_converter(tmp_path, lerobot_dataset_root):
     (root / "meta" / "info.json").write_text(json.dumps(info))
     with pytest.raises(IngestError) as err:
         open_source(root)
-    assert f"python -m {CONVERTER}" in str(err.value) and "v2.1" in str(err.value)
-    assert f"--root={root}" in str(err.value) and err.value.file == str(root)
+    assert f"sam3d ingest convert {root} --out DIR" in str(err.value) and "v2.1" in str(err.value)
+    assert err.value.file == str(root)
 
 
 def test_hub_id_offline_says_how_to_use_a_local_copy(monkeypatch):
@@ -92,13 +92,13 @@ def test_missing_video_file(tmp_path, lerobot_dataset_root):
     shutil.copytree(lerobot_dataset_root, root)
     video = next((root / "videos" / "observation.images.wrist").rglob("*.mp4"))
     video.unlink()
-    with pytest.raises(IngestError) as err:
+    # Every episode is in that one video file: none is present, and the error names the file.
+    with pytest.raises(IngestError, match="no episode of the local copy is complete") as err:
         open_source(root)
-    assert (
-        err.value.episode == 0 and str(video) in str(err.value) and "incomplete local copy" in str(err.value)
-    )
-    with pytest.raises(IngestError, match="no episode of the dataset is complete"):
-        open_source(root, skip_bad_episodes=True)
+    assert str(video) in str(err.value)
+    with pytest.raises(IngestError, match="episode 1 is absent from this local copy") as err:
+        LeRobotSource(root, episodes=[1])
+    assert err.value.episode == 1 and str(video) in str(err.value)
 
 
 def test_subtask_spans_from_lerobot_language_columns(tmp_path, lerobot_dataset_root, synthetic_episodes):

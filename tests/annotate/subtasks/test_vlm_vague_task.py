@@ -10,6 +10,7 @@ import base64
 import io
 import json
 import re
+import shutil
 
 import pytest
 from PIL import Image
@@ -69,6 +70,7 @@ def test_vague_task_message_command_annotates_with_an_endpoint(shared_samples, c
     # the frames are what the answer rests on and auto shows them too.
     for name, given in (("given", flags), ("auto", flags[:i] + flags[i + 2 :])):
         chat_server.seen.clear()
+        shutil.rmtree(tmp_path / "step_cache" / "llm", ignore_errors=True)  # ask the server again
         out = tmp_path / name
         code, output = _sam3d("annotate", ds, "--out", str(out), *given, *common)
         assert code == 0, f"{name}: {output}"
