@@ -206,20 +206,18 @@ def _unchanged(rows: Sequence[dict], token_masks: np.ndarray, previous: Any) -> 
     old_rows, old_tokens = getattr(previous, "rows", None), getattr(previous, "tokens", None)
     if old_rows is None or old_tokens is None or len(old_rows) != len(rows):
         return {}
-    keys = ("frame_index", "camera", "has_target", "box", "mask_height", "mask_width", "mask_rle")
+    keys = ("frame_index", "camera", "has_target", "mask_height", "mask_width")
     out = {}
     for i, (new, old) in enumerate(zip(rows, old_rows, strict=True)):
-        same = all(_same(new[k], old[k]) for k in keys)
+        same = all(new[k] == old[k] for k in keys) and list(new["mask_rle"]) == list(old["mask_rle"])
+        same = same and _same_box(new["box"], old["box"])
         if same and codec.bitmap_pack(token_masks[i]) == old["token_mask"]:
             out[i] = old_tokens[i]
     return out
 
 
-def _same(a: Any, b: Any) -> bool:
-    if isinstance(a, (list, tuple)) or isinstance(b, (list, tuple)):
-        return (
-            a is not None
-            and b is not None
-            and np.allclose(np.asarray(a, float), np.asarray(b, float), 0, 1e-3)
-        )
-    return a == b
+def _same_box(a: Any, b: Any) -> bool:
+    """The same box (or both none), the stored one being float32."""
+    if a is None or b is None:
+        return a is None and b is None
+    return bool(np.allclose(np.asarray(a, np.float64), np.asarray(b, np.float64), rtol=0, atol=1e-3))
