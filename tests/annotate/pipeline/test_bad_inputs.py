@@ -49,14 +49,14 @@ def test_folder_that_is_no_dataset(tmp_path):
 
 
 # 3
-def test_lerobot_v2_dataset_names_the_converter(tmp_path, small_dataset):
+def test_lerobot_v2_dataset_names_the_convert_command(tmp_path, small_dataset):
     ds = copy_dataset(small_dataset, tmp_path / "v2")
     info = json.loads((ds / "meta/info.json").read_text())
     info["codebase_version"] = "v2.1"
     (ds / "meta/info.json").write_text(json.dumps(info))
     out = tmp_path / "store"
     code, output = annotate(str(ds), "--out", str(out), "--preset", "tiny")
-    failed(code, output, out, str(ds), "convert_dataset_v21_to_v30")
+    failed(code, output, out, str(ds), f"sam3d ingest convert {ds} --out DIR")
 
 
 # 4
