@@ -32,8 +32,8 @@ MSG
   "${SAM3D[@]}" ingest inspect "$OUT/dataset/training"
   step "3/6 annotate (tiny preset: rules for subtasks, tiny Grounding DINO / SAM2 / SAM 3D teacher)"
   "${SAM3D[@]}" annotate "$OUT/dataset/training" --out "$OUT/store" --preset tiny
-  step "4/6 train (tiny preset)"
-  "${SAM3D[@]}" train --cache "$OUT/store" --out "$OUT/run" --preset tiny
+  step "4/6 train (tiny_calvin preset: the tiny one with room for robot_obs's 15 values)"
+  "${SAM3D[@]}" train --cache "$OUT/store" --out "$OUT/run" --preset tiny_calvin
   step "5/6 export a plain lerobot pi0 checkpoint (projector dropped)"
   "${SAM3D[@]}" export "$OUT/run" --out "$OUT/policy"
   step "6/6 eval in env D from calvin_env's configs: official chains 0 and 1, 10 steps per subtask (not the protocol)"
@@ -62,9 +62,9 @@ MSG
   mkdir -p "$OUT"
   step "1/4 annotate $DATASET/training"
   "${SAM3D[@]}" annotate "$DATASET/training" --out "$OUT/store" --preset default --teacher "$TEACHER"
-  step "2/4 train (pi0 + alignment)"
+  step "2/4 train (pi0 + alignment; openpi's pi0_libero recipe: the paper publishes no CALVIN recipe)"
   resume=(); [ -e "$OUT/run/checkpoints/last" ] && resume=(--resume)
-  "${SAM3D[@]}" train --cache "$OUT/store" --out "$OUT/run" --preset default "${resume[@]}"
+  "${SAM3D[@]}" train --cache "$OUT/store" --out "$OUT/run" --preset pi0_libero "${resume[@]}"
   "${SAM3D[@]}" export "$OUT/run" --out "$OUT/policy" --overwrite
   step "3/4 eval: the official protocol, 1000 chains in env D (the first 500 are the paper's comparison)"
   "${SAM3D[@]}" eval calvin --policy "$OUT/policy" --dataset "$DATASET" --workers "$WORKERS" --out "$OUT/eval"

@@ -78,8 +78,12 @@ site=$("$PY" -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')
 dest_abs=$(cd "$DEST" && pwd)
 printf '%s\n' "$dest_abs/calvin_env" "$dest_abs/calvin_models" > "$site/sam3d-calvin.pth"
 
-# 4. check: the packages import, and the protocol's pieces load.
+# 4. check: the packages import and the protocol's pieces load; the official chains are computed once and
+#    kept in $DEST (calvin_agent's get_sequences(1000) takes minutes; the eval reads them from there).
+[ -e "$DEST/sam3d-calvin-sequences-1000.json" ] \
+  || echo "computing CALVIN's official chains once (get_sequences(1000): 2 to 7 minutes on 2 cores)"
 "$PY" -c 'import pybullet, calvin_env, calvin_agent
-from sam3d.train.eval.calvin_setup import load_protocol; load_protocol()' >>"$LOG" 2>&1 \
-  || fail "calvin_env / calvin_agent do not import"
+from sam3d.train.eval.calvin_setup import load_protocol, official_sequences
+load_protocol(); official_sequences()' >>"$LOG" 2>&1 \
+  || fail "calvin_env / calvin_agent do not import, or the protocol does not load"
 echo "CALVIN installed in $VENV: pybullet 3.2.7, calvin_env and calvin_agent from ${CALVIN_SRC:-their repositories} ($DEST)"

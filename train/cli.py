@@ -39,8 +39,8 @@ def train(
     preset: Annotated[
         str,
         typer.Option(
-            help="tiny: a tiny random pi0 and a local tokenizer (CPU, seconds); pi0_libero: openpi's "
-            "pi0_libero recipe from lerobot/pi0_base."
+            help="tiny: a tiny random pi0 and a local tokenizer (CPU, seconds); tiny_calvin: the same with "
+            "room for CALVIN's 15-D state; pi0_libero: openpi's pi0_libero recipe from lerobot/pi0_base."
         ),
     ] = TrainConfig.preset,
     # Every option below defaults to None: the preset's value.

@@ -129,6 +129,13 @@ PRESETS: dict[str, TrainConfig] = {
     ),
 }
 
+# CALVIN's state is robot_obs, 15 values: the tiny recipe with room for it (`make reproduce-calvin SMOKE=1`).
+PRESETS["tiny_calvin"] = dataclasses.replace(
+    PRESETS["tiny"],
+    preset="tiny_calvin",
+    policy=dataclasses.replace(PRESETS["tiny"].policy, max_state_dim=16),
+)
+
 
 def preset(name: str, **overrides: Any) -> TrainConfig:
     """The named preset with `overrides`, each a TrainConfig or a PolicySpec field (None: the preset's)."""

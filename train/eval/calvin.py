@@ -16,6 +16,7 @@ from __future__ import annotations
 import hashlib
 import json
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -147,8 +148,13 @@ def read_journal(path: Path) -> dict[int, dict[str, Any]]:
     return done
 
 
-def run(cfg: CalvinEvalConfig, policy: Any = None) -> dict[str, Any]:
-    """Evaluate; `policy` (anything with `act_chunks`) replaces the checkpoint's policy (tests, benchmarks)."""
+def run(
+    cfg: CalvinEvalConfig,
+    policy: Any = None,
+    on_chain: Callable[[ChainResult, tuple[float, float, float]], None] | None = None,
+) -> dict[str, Any]:
+    """Evaluate; `policy` (anything with `act_chunks`) replaces the checkpoint's policy (tests, benchmarks);
+    `on_chain(result, (start, reset_done, end))` is called as each chain finishes (monotonic times)."""
     from sam3d import console
     from sam3d.train.eval.libero_workers import run_episodes
 
@@ -195,6 +201,8 @@ def run(cfg: CalvinEvalConfig, policy: Any = None) -> dict[str, Any]:
         next_chain = [next(order, None)]
 
         def on_done(res: ChainResult, span: tuple[float, float, float]) -> None:
+            if on_chain is not None:
+                on_chain(res, span)
             # Lines go out in chain order (a chain that finishes early waits for those before it).
             finished[res.chain] = res
             while next_chain[0] is not None and next_chain[0] in finished:
