@@ -31,7 +31,7 @@ def _answer_from_images(body: dict) -> dict:
             img = Image.open(io.BytesIO(base64.b64decode(p["image_url"]["url"].split(",", 1)[1])))
             img.load()
             images.append(img)
-    if not images or min(i.size[0] for i in images) < 64:
+    if not images:
         return {
             "subtasks": [{"text": "pick up the white letter d", "target": SEEN_TARGET, "destination": None}]
         }
@@ -53,7 +53,8 @@ def _sam3d(*args: str) -> tuple[int, str]:
     return res.exit_code, " ".join(res.output.split())
 
 
-@pytest.mark.timeout(1800)  # ~1.5 min on an idle 2-core machine; the two runs share a step cache
+@pytest.mark.slow  # two annotate runs of the real SO-101 sample: 1.5 to 3 minutes on 2 cores
+@pytest.mark.timeout(1800)
 def test_vague_task_message_command_annotates_with_an_endpoint(shared_samples, chat_server, tmp_path):
     ds = str(shared_samples / "lerobot" / "so101_wrist_v30")
     common = ["--preset", "tiny", "--episodes", "4:5", "--no-progress"]
@@ -95,3 +96,19 @@ def test_an_instruction_that_names_its_target_goes_to_the_text_llm(chat_server, 
     d = dec.decompose("pick up the cube and place it in the box", episode=object())
     assert [s.target for s in d.subtasks] == ["cube"]
     assert isinstance(chat_server.seen[-1].body["messages"][-1]["content"], str)  # text only, no image
+
+
+def test_auto_shows_the_frames_when_the_instruction_names_no_target(chat_server, tmp_path):
+    """The default tier's version of the test above: `--llm openai` with vision auto, an instruction that
+    names no target and an episode with frames: the request carries the contact sheets, and the target the
+    server reads off them is accepted."""
+    from vlm_helpers import framed_episode
+
+    from sam3d.annotate.subtasks.config import SubtasksConfig, build_decomposer
+
+    dec = build_decomposer(SubtasksConfig(backend="openai", url=chat_server.url, model="m", retries=0))
+    chat_server.default = ("answer_from", _answer_from_images)
+    d = dec.decompose("pick and place", episode=framed_episode())
+    parts = chat_server.seen[-1].body["messages"][-1]["content"]
+    assert [p["type"] for p in parts].count("image_url") == 2  # one sheet per camera
+    assert [s.target for s in d.subtasks] == [SEEN_TARGET]
