@@ -1,6 +1,6 @@
 """CALVIN: the install message, pyhash's stand-in, the policy's keys, and the harness in CALVIN's real env D
 (the official chains in order, resumable, the same per-chain results on 1 and 2 workers, a do-nothing policy
-at 0). The oracle's tasks one by one: test_calvin_oracle.py. The CALVIN-layout rollouts: test_calvin_rollouts.py."""
+at 0). The oracle's tasks one by one: test_calvin_oracle.py. The CALVIN-layout rollouts through stage one: tests/test_calvin_rollouts.py."""
 
 from __future__ import annotations
 

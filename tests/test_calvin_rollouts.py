@@ -1,4 +1,4 @@
-"""Episodes rendered by CALVIN's simulator, in CALVIN's own layout, read by stage one's CALVIN reader and by
+"""Episodes rendered by CALVIN's simulator (stage two's rollout tool), in CALVIN's own layout, read by stage one's
 `sam3d ingest inspect`. (`make reproduce-calvin SMOKE=1` takes them on through annotate, verify, train and
 the eval.)"""
 
