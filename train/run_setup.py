@@ -133,7 +133,10 @@ def build_policy_config(cfg: TrainConfig, manifest, ds_meta, run_dir: Path) -> P
     # Dataset keys as pi0 takes them (train/keys.py); the cameras in lerobot's order for this dataset.
     keys = key_map(manifest, ds_meta.camera_keys)
     feats = dataset_to_policy_features(renamed(ds_meta.features, keys))
-    inputs = {keys.get(k, k): feats[keys.get(k, k)] for k in policy_cameras(manifest, ds_meta)}
+    cams = [keys.get(k, k) for k in policy_cameras(manifest, ds_meta)]
+    inputs = {
+        k: feats[k] for k in cams if k in feats
+    }  # a store camera the dataset lacks: check_store says so
     inputs[OBS_STATE] = feats[OBS_STATE]
     p = cfg.policy
     for what, ft, most in (
