@@ -109,7 +109,8 @@ def write_mp4(path: Path, frames: list[np.ndarray], fps: float) -> None:
             c.mux(packet)
 
 
-def _dataset_root(store: Path, manifest) -> Path:
+def dataset_root(store: Path, manifest) -> Path:
+    """The LeRobot dataset the store annotates (its frames are what is drawn)."""
     root = Path(manifest.source.dataset_root)
     return root if root.is_absolute() else store / root
 
@@ -133,7 +134,7 @@ def render_episode(cfg: InspectConfig, reader, stats: EpisodeStats, out: Path) -
     m = reader.manifest
     table = reader.rows(stats.episode_index).to_pylist()
     n_cam = len(m.cameras)
-    src = LeRobotSource(_dataset_root(cfg.store, m), episodes=[stats.episode_index])
+    src = LeRobotSource(dataset_root(cfg.store, m), episodes=[stats.episode_index])
     ep = next(iter(src.episodes()))
     if ep.length != stats.frames:
         raise InspectError(

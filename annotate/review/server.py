@@ -130,12 +130,12 @@ class Review:
 
     def _decoded(self, e: int, camera: int) -> list[np.ndarray]:
         from sam3d.annotate.ingest.lerobot import LeRobotSource
-        from sam3d.annotate.report.draw import _dataset_root
+        from sam3d.annotate.report.draw import dataset_root
 
         with self._lock:  # one decode per (episode, camera); the last few kept for scrubbing
             key = (e, camera)
             if key not in self._frames:
-                src = LeRobotSource(_dataset_root(self.store, self.reader.manifest), episodes=[e])
+                src = LeRobotSource(dataset_root(self.store, self.reader.manifest), episodes=[e])
                 ep = next(iter(src.episodes()))
                 self._frames[key] = list(ep.frames(self.reader.cameras[camera]))
                 while len(self._frames) > 8:
