@@ -77,3 +77,16 @@ def test_stage_one_reads_the_rendered_episodes(calvin_rollouts):
     r = CliRunner().invoke(app, ["ingest", "inspect", str(calvin_rollouts)])
     assert r.exit_code == 0, r.output
     assert "CalvinSource, 2 episodes, 10 frames" in r.output
+
+
+@pytest.mark.slow  # stage one's tiny models over the rendered frames: about 2 minutes on 2 cores
+def test_annotate_reads_the_rendered_episodes_and_the_store_verifies(calvin_rollouts, tmp_path):
+    from sam3d.cli import app
+
+    store = tmp_path / "store"
+    r = CliRunner().invoke(app, ["annotate", str(calvin_rollouts), "--out", str(store), "--preset", "tiny"])
+    assert r.exit_code == 0, r.output
+    r = CliRunner().invoke(app, ["verify", str(store)])
+    assert r.exit_code == 0 and "complete: 2/2 episodes done" in r.output and "0 problem(s)" in r.output, (
+        r.output
+    )
