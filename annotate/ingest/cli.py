@@ -244,8 +244,17 @@ def run_convert(config: ConvertConfig) -> None:
 
         report = run(config, on_frame=bar.advance, on_episode=on_episode)
     dropped = sum(int(e.get("dropped_ticks", 0)) for e in report.episodes)
+    absent = [s["episode_index"] for s in report.skipped if "absent from the local copy" in s["reason"]]
     for s in report.skipped:
-        console.warn(f"skipped episode {s['episode_index']}: {s['reason']}")
+        if s["episode_index"] not in absent:
+            console.warn(f"skipped episode {s['episode_index']}: {s['reason']}")
+    if absent:  # a partial local copy: one note, the reasons in the report
+        from sam3d.annotate.ingest.lerobot_local import short_list
+
+        console.warn(
+            f"{len(absent)} episode(s) absent from the local copy (files missing), not converted: "
+            f"{short_list(absent)}; each with its file in {Path(config.out) / 'meta' / 'sam3d_ingest.json'}"
+        )
     console.result(
         f"wrote {len(report.episodes)} episodes, {report.frames} frames to {report.out} "
         f"({report.fps_throughput:.1f} frames/s)"

@@ -146,7 +146,13 @@ class LeRobotSource:
     # -- episodes
 
     def episodes(self) -> Iterator[Episode]:
-        self.skipped = []
+        # A partial local copy's absent episodes are not read: recorded (convert's report lists them).
+        self.skipped = [
+            SkippedEpisode(
+                ep, f"[file {self.origin}, episode {ep}] absent from the local copy: {why}", self.origin
+            )
+            for ep, why in sorted(self.absent.items())
+        ]
         ds = self.dataset
         hf = ds.hf_dataset
         table = (
