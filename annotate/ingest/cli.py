@@ -29,6 +29,9 @@ class InspectConfig:
     mapping_out: Path | None = None
     overwrite: bool = False
     json: bool = False
+    camera_keys: tuple[str, ...] | None = None  # a LeRobot dataset's feature choice, overridden
+    state_key: str | None = None
+    action_key: str | None = None
 
 
 @ingest_app.command("inspect")
@@ -57,10 +60,27 @@ def inspect_cmd(
             help="Print the report as JSON (topics, notes, the proposed mapping's text) for scripts.",
         ),
     ] = InspectConfig.json,
+    camera_keys: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--camera-keys",
+            help="A LeRobot dataset: the camera features to use (repeatable or comma-separated; default: "
+            "every video/image feature).",
+        ),
+    ] = None,
+    state_key: Annotated[
+        str | None, typer.Option(help="A LeRobot dataset: the state feature (default: found by what it is).")
+    ] = InspectConfig.state_key,
+    action_key: Annotated[
+        str | None, typer.Option(help="A LeRobot dataset: the action feature (default: found by what it is).")
+    ] = InspectConfig.action_key,
 ) -> None:
-    """List topics, types, counts, rates and the time span (one line per topic), and propose a mapping."""
+    """List topics, types, counts, rates and the time span (one line per topic), and propose a mapping.
+    For a LeRobot dataset: its cameras, state and action (what was chosen and why), present and absent
+    episodes."""
+    cams = tuple(k.strip() for c in camera_keys or () for k in c.split(",") if k.strip()) or None
     with user_errors():
-        run_inspect(InspectConfig(file, mapping_out, overwrite, json))
+        run_inspect(InspectConfig(file, mapping_out, overwrite, json, cams, state_key, action_key))
 
 
 def run_inspect(config: InspectConfig) -> None:
@@ -78,7 +98,12 @@ def _run_inspect(config: InspectConfig) -> None:
 
     kind = detect_format(config.file)
     if kind != "ros":
-        summary = _inspect_dataset(config.file)
+        summary = _inspect_dataset(
+            config.file,
+            camera_keys=config.camera_keys,
+            state_key=config.state_key,
+            action_key=config.action_key,
+        )
         if config.mapping_out:
             raise IngestError("a LeRobot or CALVIN input needs no mapping; nothing written", file=config.file)
         console.result(json.dumps(summary, indent=1) if config.json else _dataset_line(summary))
@@ -119,10 +144,10 @@ def _run_inspect(config: InspectConfig) -> None:
         )
 
 
-def _inspect_dataset(path: Path) -> dict:
+def _inspect_dataset(path: Path, **keys) -> dict:
     from sam3d.annotate.ingest import open_source
 
-    src = open_source(path)
+    src = open_source(path, **keys)
     n = frames = 0
     last = None
     present = []
@@ -162,11 +187,15 @@ def _dataset_line(s: dict) -> str:
     from sam3d.annotate.ingest.lerobot_local import short_list
 
     f, why = s["features"], s["features"]["why"]
+
+    def reason(role: str, option: str) -> str:
+        return why[role] if why[role].startswith("--") else f"{why[role]}; override with {option}"
+
     lines = [
         head,
-        f"  cameras: {', '.join(f['cameras'])} ({why['cameras']}; override with --camera-keys)",
-        f"  state:   {f['state']} [{s['state_dim']}] ({why['state']}; override with --state-key)",
-        f"  action:  {f['action']} [{s['action_dim']}] ({why['action']}; override with --action-key)",
+        f"  cameras: {', '.join(f['cameras'])} ({reason('cameras', '--camera-keys')})",
+        f"  state:   {f['state']} [{s['state_dim']}] ({reason('state', '--state-key')})",
+        f"  action:  {f['action']} [{s['action_dim']}] ({reason('action', '--action-key')})",
         f"  episodes present: {short_list(s['present_episodes'], 20)}",
     ]
     absent = s["absent_episodes"]

@@ -45,6 +45,13 @@ def test_layout_inspects_annotates_verifies_and_trains(tmp_path, layout, cameras
     assert code == 0, output
     assert f"cameras: {', '.join(cameras)} (" in output and f"state: {state} [" in output
     assert f"action: {action} [" in output and "episodes present: 0, 1" in output
+    if layout == "libero_openpi":  # the options override the choice
+        code, output = sam3d(
+            "ingest", "inspect", root, "--camera-keys", "wrist_image", "--action-key", "actions"
+        )
+        assert code == 0 and "cameras: wrist_image (--camera-keys" in output, output
+        code, output = sam3d("ingest", "inspect", root, "--state-key", "image")
+        assert code == 2 and "--state-key image: not a float vector" in output, output
 
     store = tmp_path / "store"
     code, output = annotate_one(root, store)
