@@ -175,3 +175,8 @@ def test_review_in_a_browser_then_annotate_verify_and_train(review_server, tmp_p
     assert res.exit_code == 0, res.output
     config = json.loads((run / "train_config.json").read_text())["store"]
     assert config["episodes"] == [0, 2] and config["episodes_rejected"] == [1]
+    # ... and the lerobot-train command samples the others only.
+    res = CliRunner().invoke(
+        app, ["train", "--cache", str(store), "--out", str(tmp_path / "lr"), "--print-lerobot-command"]
+    )
+    assert res.exit_code == 0 and "--dataset.episodes=[0,2]" in res.output, res.output
