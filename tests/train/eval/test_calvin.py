@@ -166,3 +166,37 @@ def test_the_kept_chains_are_get_sequences_own():
 
     fresh = [(dict(s), tuple(q)) for s, q in get_sequences(1000)]
     assert cs.official_sequences() == fresh
+
+
+@needs_calvin
+def test_env_d_from_calvin_envs_configs_and_from_a_datasets_merged_config(tmp_path):
+    """By default env D is composed from calvin_env's configs; `--dataset` uses the dataset's
+    validation/.hydra/merged_config.yaml instead (here: one written from the composed config, as CALVIN's
+    renderer saves it), and both make the same env: the same observation from the same initial scene."""
+    from omegaconf import OmegaConf
+
+    from sam3d.train.eval import calvin_setup as cs
+
+    cfg, origin = cs.env_config()
+    assert "scene=calvin_scene_D_eval" in origin and cfg.scene.objects.fixed_objects.table.file.startswith(
+        "calvin_table_D"
+    )
+    assert (cfg.cameras.static.width, cfg.cameras.gripper.width) == (200, 84)
+    merged = tmp_path / "task_D" / "validation" / ".hydra" / "merged_config.yaml"
+    merged.parent.mkdir(parents=True)
+    OmegaConf.save(OmegaConf.to_container(cfg, resolve=True), merged)
+    assert cs.env_config(tmp_path / "task_D")[1] == str(merged)
+    robot_obs, scene_obs = cs.load_protocol().state_for(CHAIN_0[0])
+    seen = []
+    for dataset in (None, tmp_path / "task_D"):
+        env = cs.make_env(dataset)
+        try:
+            obs = env.reset(robot_obs=robot_obs, scene_obs=scene_obs)
+            seen.append((obs["robot_obs"], obs["scene_obs"], obs["rgb_obs"]["rgb_static"]))
+        finally:
+            env.close()
+    assert seen[0][2].shape == (200, 200, 3) and seen[0][2].std() > 10
+    for a, b in zip(seen[0], seen[1], strict=True):
+        np.testing.assert_allclose(a, b, atol=1e-6)
+    with pytest.raises(FileNotFoundError, match="merged_config.yaml"):
+        cs.env_config(tmp_path)
