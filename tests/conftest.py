@@ -34,6 +34,8 @@ LONG_MODULES = (
     "tests/train/test_train_export.py",
     "tests/train/eval/test_libero.py",
     "tests/train/eval/test_libero_env.py",
+    "tests/train/eval/test_calvin.py",
+    "tests/train/eval/test_calvin_oracle.py",
     "tests/annotate/pipeline/test_kill_resume.py",
     "tests/test_store_compat.py",
     "tests/annotate/pipeline/test_demo.py",
