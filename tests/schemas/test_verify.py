@@ -157,3 +157,32 @@ def test_cli_exit_codes_and_messages(store):
     )
     assert bad.returncode == 1
     assert "episode_000000.json" in bad.stderr and "missing" in bad.stderr
+
+
+def test_rejection_marks_and_the_edits_file_sha256_are_checked(store, tmp_path):
+    """A store made with an edits file: marks matching the manifest's record verify 0; the edits file
+    changed since it was applied is 3 (apply it again); marks that disagree with the record are corrupt."""
+    from sam3d.schemas.fileio import sha256_bytes
+    from sam3d.schemas.manifest import EditsRecord
+    from sam3d.schemas.records import JournalEntry
+    from sam3d.schemas.store import read_manifest
+
+    edits = tmp_path / "store.edits.toml"
+    edits.write_text('version = 1\n[episodes.1]\nstatus = "rejected"\nreason = "fails"\n')
+    record = EditsRecord(path=str(edits), sha256=sha256_bytes(edits.read_bytes()), rejected=[1])
+    m = read_manifest(store)
+    (store / "manifest.json").write_text(m.model_copy(update={"edits": record}).to_json())
+    journal = store / "journal.jsonl"
+    with journal.open("a") as f:
+        f.write(JournalEntry(event="rejected", episode_index=1).model_dump_json() + "\n")
+    assert verify_store(store).exit_code == 0
+    edits.write_text(edits.read_text() + 'note = "later"\n')
+    report = verify_store(store)
+    assert report.exit_code == 3 and "changed since it was applied" in str(report.problems[0])
+    edits.unlink()  # the file is outside the store: gone (another machine), nothing to compare
+    assert verify_store(store).exit_code == 0
+    journal.write_text(
+        "".join(line + "\n" for line in journal.read_text().splitlines() if "rejected" not in line)
+    )
+    report = verify_store(store)
+    assert report.exit_code == 1 and "differ from the manifest's edits record" in str(report.problems[0])

@@ -248,3 +248,26 @@ def test_an_edited_episode_reuses_what_its_edit_left_and_equals_a_fresh_run(
     for kind in ("subtasks", "frames", "tokens"):
         rel = next(k for k in after if k.startswith(kind + "/") and "episode_000002" in k)
         assert (fresh / rel).read_bytes() == after[rel], rel
+
+
+def test_the_cli_prints_the_url_and_warns_for_another_host(gt_store, tmp_path, monkeypatch):
+    """`sam3d review`: the URL with its token on stdout; binding anything but 127.0.0.1 needs --host and
+    is warned about. (The server is stopped at once, as by Ctrl-C.)"""
+    from http.server import ThreadingHTTPServer
+
+    from typer.testing import CliRunner
+
+    from sam3d.cli import app
+
+    def interrupted(self, *a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(ThreadingHTTPServer, "serve_forever", interrupted)
+    edits = tmp_path / "e.toml"
+    res = CliRunner().invoke(app, ["review", str(gt_store), "--edits", str(edits)])
+    assert res.exit_code == 0, res.output
+    assert "http://127.0.0.1:" in res.output and "?token=" in res.output and "reachable" not in res.output
+    res = CliRunner().invoke(app, ["review", str(gt_store), "--edits", str(edits), "--host", "0.0.0.0"])
+    assert res.exit_code == 0 and "--host 0.0.0.0" in res.output and "other machines" in res.output
+    res = CliRunner().invoke(app, ["review", str(tmp_path / "none")])
+    assert res.exit_code == 2 and "no manifest" in res.output
