@@ -1,5 +1,7 @@
 """The scorer of `sam3d eval annotate` and the oracle grounding, on a real LeRobot dataset (lerobot's writer)
-with a hand-made simulator truth: square objects aligned to the student's cells.
+with a hand-made simulator truth: square objects aligned to the student's cells. Both stages meet here
+(stage one annotates, stage two's eval scores), so the file sits at the top of tests/. Slow tier: the
+boundary accuracy of the subtask step measured live on the expert's LIBERO-10 episodes.
 
 The oracle fed the truth itself scores 1.0; fed the truth shifted right by k pixels it scores what the
 geometry says, computed here by hand: two a x a squares offset by k overlap in (a - k) x a, so IoU is
@@ -12,6 +14,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -174,3 +177,19 @@ def test_cli_exit_codes(tmp_path, monkeypatch):
     monkeypatch.setattr(calvin_setup, "require_calvin", missing)
     r = run("--suite", "calvin")
     assert r.exit_code == 4 and "calvin_env not installed" in r.output
+
+
+@pytest.mark.slow  # 9 multi-stage expert episodes (up to 900 blind steps each): many minutes on 2 cores
+def test_boundary_accuracy_live_on_libero_10():
+    import importlib.util
+
+    from sam3d.train.eval.libero_setup import prepare_libero
+
+    prepare_libero()  # LIBERO is part of `make install`: its absence fails here, saying how to install it
+    path = Path(__file__).parents[1] / "benchmarks" / "expert_boundaries.py"
+    spec = importlib.util.spec_from_file_location("expert_boundaries", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    rows = bench.run("10", [0, 1, 7], 1, ["plain", "regrasp", "press"])
+    hit, n = sum(r["hit"] for r in rows), sum(r["counted"] for r in rows)
+    assert {r["variant"] for r in rows} == {"plain", "regrasp", "press"} and hit / n >= 0.9, (hit, n)

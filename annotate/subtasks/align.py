@@ -35,7 +35,8 @@ _EMPTY = {"grasp": 4.0, "contact": 2.0, None: 2.0}
 _EXTRA_GRASP = 2.0  # a second grasp cycle in one subtask that is no regrasp of the first
 _EXTRA_REGRASP = 0.2  # the same object grasped again where it was let go (a slip, a drop)
 _SPLIT_REGRASP = 1.0  # a regrasp opening a subtask: it belongs to the object grasped before it
-_MISS_AFTER = 0.3  # a closure on nothing after a grasp subtask's last grasp (no grasp left to retry)
+_MISS_AFTER = 0.6  # a closure on nothing after a grasp subtask's last grasp: no grasp left to retry (above a
+# contact subtask's second stroke, which is what a press after a release more likely is)
 _MISS_ALONE = 3.0  # a grasp subtask whose only closures held nothing
 _EXTRA_CONTACT = 0.3
 

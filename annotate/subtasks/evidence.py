@@ -83,17 +83,20 @@ def _smooth(x: np.ndarray, w: int) -> np.ndarray:
 def mirrored_fingers(state: np.ndarray | None) -> tuple[int, int] | None:
     """The two finger-joint dims of a LIBERO-layout state (8-D: pos 3, axis-angle 3, fingers 2), when the
     last two dims move as a pair: equal magnitudes (LIBERO: +w/2 and -w/2; either sign), each keeping its
-    sign; else None."""
+    sign (up to a hair past zero); else None."""
     if state is None or np.ndim(state) != 2 or state.shape[1] < 2 or state.shape[0] < 2:
         return None
     a, b = _fill_nan(state[:, -2]), _fill_nan(state[:, -1])
     if np.ptp(a) <= 1e-9 and np.ptp(b) <= 1e-9:
         return None
-    tol = 1e-3 * max(1.0, float(np.abs(a).max()), float(np.abs(b).max()))
+    top = max(float(np.abs(a).max()), float(np.abs(b).max()))
+    tol = max(1e-3 * max(1.0, top), 0.05 * top)  # a closed finger may read a little past zero
     if not all((x >= -tol).all() or (x <= tol).all() for x in (a, b)):
         return None
-    mag = np.maximum(np.abs(a), np.abs(b))
-    if (np.abs(np.abs(a) - np.abs(b)) <= 0.2 * mag + 1e-4).mean() < 0.9:
+    # Equal magnitudes up to a tenth of the opening: a real hand closed on nothing reads a few mm on one
+    # finger and about zero (or just past it) on the other (LIBERO's Panda: 0.0036 and +0.0009).
+    scale = float(np.maximum(np.abs(a), np.abs(b)).max())
+    if (np.abs(np.abs(a) - np.abs(b)) <= 0.1 * scale + 1e-4).mean() < 0.9:
         return None
     d = state.shape[1]
     return d - 2, d - 1
@@ -110,7 +113,8 @@ def finger_width(
         return _fill_nan(s), None
     if s.ndim != 2 or s.shape[1] == 0:
         return None
-    pair = mirrored_fingers(s) if gripper_index is None or gripper_index in (-1, -2, s.shape[1] - 1) else None
+    last_two = (-1, -2, s.shape[1] - 1, s.shape[1] - 2)  # either finger named as the gripper (LIBERO's names)
+    pair = mirrored_fingers(s) if gripper_index is None or gripper_index in last_two else None
     if pair is not None:
         return np.abs(_fill_nan(s[:, pair[0]])) + np.abs(_fill_nan(s[:, pair[1]])), 0.0
     return _fill_nan(s[:, -1 if gripper_index is None else gripper_index]), None

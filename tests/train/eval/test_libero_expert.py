@@ -1,24 +1,20 @@
 """The scripted expert in LIBERO's real simulator, and the truth it writes beside its episodes.
 
 Default tier: one short expert episode of libero_object task 0 (fixed initial state 0), rendered and
-written by lerobot's writer, with its instance labels and the grasp read from the finger contacts; and
-the boundary rules replayed on state traces the expert made in the simulator (`EXPERT_TRACES`, written by
-`benchmarks/expert_boundaries.py --save`). Slow tier (minutes of simulator time on 2 cores): the expert's
-success on LIBERO-Object's first initial states, the boundary accuracy measured live on LIBERO-10's
-multi-stage tasks in every variant, and `sam3d eval annotate` with the oracle on a real expert episode.
+written by lerobot's writer, with its instance labels and the grasp read from the finger contacts. Slow
+tier (minutes of simulator time on 2 cores): the expert's success on LIBERO-Object's first initial
+states, and `sam3d eval annotate` with the oracle on a real expert episode. Stage one on the expert's
+episodes (the boundaries) is tested in `tests/test_eval_annotate.py` and
+`tests/annotate/subtasks/test_expert_traces.py`, since tests/train never reaches annotate/.
 """
 
 from __future__ import annotations
-
-import json
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from sam3d.train.eval.libero_setup import prepare_libero
 
-EXPERT_TRACES = Path(__file__).parents[2] / "annotate" / "subtasks" / "data" / "libero_expert_traces.npz"
 SHORT = 45  # frames: approach, descent and the grasp (about frame 35), not the carry
 
 
@@ -63,40 +59,6 @@ def test_short_expert_episode_layout_and_truth(short_episode):
     assert not truth.success  # cut before the place
 
 
-def test_boundaries_on_the_experts_simulated_traces():
-    """The subtask step on the expert's LIBERO-10 episodes (plain, regrasp, press with closed fingers):
-    at least 0.9 of the boundaries inside the windows the simulator's contacts give."""
-    from sam3d.annotate.subtasks.step import EpisodeInput, SubtaskStep
-    from sam3d.schemas.sim_truth import SimTruth
-    from sam3d.train.eval.annotate_score import boundary_hits
-    from sam3d.train.eval.libero_rollouts import ACTION_NAMES, STATE_NAMES
-
-    z = np.load(EXPERT_TRACES)
-    meta = json.loads(str(z["meta"]))
-    step = SubtaskStep()
-    hits = counted = 0
-    variants = set()
-    for i, m in enumerate(meta):
-        truth = SimTruth.model_validate(m["truth"])
-        state, action = z[f"state_{i}"], z[f"action_{i}"]
-        subs = step.subtasks(
-            EpisodeInput(
-                i,
-                truth.instruction,
-                state,
-                action,
-                len(state),
-                state_names=tuple(STATE_NAMES),
-                action_names=tuple(ACTION_NAMES),
-            )
-        )
-        h, n = boundary_hits(truth, [s.start_frame for s in subs.subtasks[1:]])
-        hits, counted = hits + h, counted + n
-        variants.add(truth.variant)
-    assert variants == {"plain", "regrasp", "press"} and counted >= 8
-    assert hits / counted >= 0.9, (hits, counted)
-
-
 @pytest.mark.slow  # about 10 simulator resets and 1200 blind steps: minutes on 2 cores
 def test_expert_succeeds_on_libero_object():
     prepare_libero()  # LIBERO is part of `make install`: its absence fails here, saying how to install it
@@ -104,20 +66,6 @@ def test_expert_succeeds_on_libero_object():
 
     rates = success_rates("libero_object", tuple(range(10)), 1, progress=False)
     assert rates["trials"] == 10 and rates["success_rate"] >= 0.6, rates
-
-
-@pytest.mark.slow  # 9 multi-stage expert episodes (up to 900 blind steps each): many minutes on 2 cores
-def test_boundary_accuracy_live_on_libero_10():
-    import importlib.util
-
-    prepare_libero()  # LIBERO is part of `make install`: its absence fails here, saying how to install it
-    path = Path(__file__).parents[3] / "benchmarks" / "expert_boundaries.py"
-    spec = importlib.util.spec_from_file_location("expert_boundaries", path)
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
-    rows = bench.run("10", [0, 1, 7], 1, ["plain", "regrasp", "press"])
-    hit, n = sum(r["hit"] for r in rows), sum(r["counted"] for r in rows)
-    assert {r["variant"] for r in rows} == {"plain", "regrasp", "press"} and hit / n >= 0.9, (hit, n)
 
 
 @pytest.mark.slow  # renders a whole expert episode and annotates it: minutes on 2 cores
