@@ -160,8 +160,11 @@ class Review:
 
     def pending(self) -> dict[str, Any]:
         """The command that applies the edits file, and how many episodes and frames it recomputes."""
+        from sam3d.schemas.store import read_manifest
+
         current, _ = edits_io.read_current(self.edits_path)
-        redo = [e for e in changed(current, self.reader.manifest.edits) if e in self.stats]
+        applied = read_manifest(self.store).edits  # read again: an `--edits` run may have applied it since
+        redo = [e for e in changed(current, applied) if e in self.stats]
         return {
             "command": self.command,
             "recompute_episodes": redo,
