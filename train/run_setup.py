@@ -336,6 +336,8 @@ def resolved_config(cfg: TrainConfig, accelerator, inputs: Inputs, frames_sample
             "episodes_left_out": inputs.left_out,  # without targets, not sampled (--allow-incomplete)
             # marked rejected in the journal by `sam3d annotate --edits`: not sampled
             "episodes_rejected": rejected_episodes(read_journal(store.root)[0]),
+            # absent from the dataset's local copy when it was annotated: not sampled
+            "episodes_absent": list(m.source.absent_episodes),
             "frames_sampled": frames_sampled,
         },
     }

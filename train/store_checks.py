@@ -147,11 +147,14 @@ def training_episodes(
     targets are refused (`StoreIncompleteError`, naming them) unless `allow_incomplete`; then they are left
     out of sampling, never trained without targets. Episodes the journal marks rejected (an edits file's,
     applied by `sam3d annotate --edits`) are in neither list: never trained on. Read from the journal: no
-    hashing."""
+    hashing. Episodes the manifest records as absent from a partial local copy are in neither list."""
     root = Path(root)
     entries = read_journal(root)[0]
     done, rejected = set(done_episodes(entries)), set(rejected_episodes(entries))
-    episodes = [int(e) for e in ds_meta.episodes["episode_index"]]
+    # Absent from the dataset's local copy when it was annotated (a partial download): not in the store
+    # and not readable from the dataset, so neither trained on nor owed.
+    absent = set(read_store_manifest(root).source.absent_episodes)
+    episodes = [int(e) for e in ds_meta.episodes["episode_index"] if int(e) not in absent]
     missing = [e for e in episodes if e not in done]
     finished = [e for e in episodes if e in done and e not in rejected]
     if not finished and not missing:

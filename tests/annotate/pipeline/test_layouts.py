@@ -100,6 +100,28 @@ def test_partial_v3_copy(tmp_path):
     summary = json.loads((store / "annotate_summary.json").read_text())
     assert summary["absent_episodes"] == list(range(3, 10))
 
+    # Training owes only the present episodes: the absent ones are neither trained on nor missing.
+    code, output = sam3d(
+        "train", "--cache", store, "--out", tmp_path / "run", "--steps", 1, "--batch-size", 2
+    )
+    assert code == 2 and "2 of the dataset's 3 episodes have no targets (episodes 1, 2)" in output, output
+    code, output = sam3d(
+        "train",
+        "--cache",
+        store,
+        "--out",
+        tmp_path / "run",
+        "--steps",
+        1,
+        "--batch-size",
+        2,
+        "--allow-incomplete",
+    )
+    assert code == 0, output
+    resolved = json.loads((tmp_path / "run" / "train_config.json").read_text())["store"]
+    assert (resolved["episodes"], resolved["episodes_left_out"]) == ([0], [1, 2])
+    assert resolved["episodes_absent"] == list(range(3, 10))
+
     missing = tmp_path / "missing"
     code, output = annotate_one(root, missing, 5)
     assert code == 2 and "episode 5 is absent" in output, output
