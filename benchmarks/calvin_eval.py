@@ -58,8 +58,14 @@ class TinyPolicy:
             np.concatenate([o["rgb_obs"]["rgb_static"][::16, ::16].reshape(-1) / 255.0, o["robot_obs"]])
             for o in observations
         ]
+        # One row at a time, as CalvinRunner queries: a batch's floats depend on its other rows.
         with torch.inference_mode():
-            out = self.net(torch.from_numpy(np.stack(rows).astype(np.float32))).numpy().reshape(-1, self.n, 7)
+            out = np.stack(
+                [
+                    self.net(torch.from_numpy(r.astype(np.float32))[None]).numpy().reshape(self.n, 7)
+                    for r in rows
+                ]
+            )
         noise = np.stack([r.standard_normal((self.n, 7)).astype(np.float32) * 0.05 for r in rngs])
         a = np.clip(out + noise, -1, 1)
         a[..., 6] = np.where(a[..., 6] > 0, 1.0, -1.0)

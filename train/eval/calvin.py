@@ -81,7 +81,10 @@ class CalvinRunner:
     """A lerobot policy on CALVIN observations, batched over envs: camera `observation.images.rgb_static` gets
     CALVIN's `rgb_static`, and so on by name; the state is `robot_obs` (or its first 7); the 7-D relative
     action's gripper is binarised to CALVIN's -1 (close) / +1 (open). The flow noise of each query comes from
-    the chain's generator (`predict_chunk`)."""
+    the chain's generator (`predict_chunk`), and the chains waiting together are queried one at a time: a
+    batched forward's floats depend on what else is in the batch (measured: 6e-8 on a linear layer), and
+    CALVIN's 360-step rollouts are chaotic enough for that to change a chain's trajectory, so batching would
+    make the results depend on `--workers`."""
 
     def __init__(
         self, policy, preprocessor, postprocessor, cameras: tuple[str, ...] = ("rgb_static", "rgb_gripper")
@@ -92,24 +95,25 @@ class CalvinRunner:
     def act_chunks(
         self, observations: list[dict[str, Any]], instructions: list[str], rngs: list[np.random.Generator]
     ) -> list[np.ndarray]:
+        return [self._act(o, t, r) for o, t, r in zip(observations, instructions, rngs, strict=True)]
+
+    def _act(self, observation: dict[str, Any], instruction: str, rng: np.random.Generator) -> np.ndarray:
         import torch
 
-        batch: dict[str, Any] = {}
+        batch: dict[str, Any] = {"task": [instruction]}
         for key in self.cameras:
-            name = key.removeprefix(CAMERA_PREFIX)
-            img = np.stack([o["rgb_obs"][name] for o in observations])
-            batch[key] = torch.from_numpy(img).permute(0, 3, 1, 2).float() / 255.0
+            img = np.asarray(observation["rgb_obs"][key.removeprefix(CAMERA_PREFIX)])
+            batch[key] = torch.from_numpy(img).permute(2, 0, 1)[None].float() / 255.0
         if self.state_dim:
-            state = np.stack([o["robot_obs"][: self.state_dim] for o in observations]).astype(np.float32)
-            batch[STATE_KEY] = torch.from_numpy(state)
-        batch["task"] = list(instructions)
-        actions = self.post(predict_chunk(self.policy, self.pre(batch), rngs))
-        a = actions.detach().float().cpu().numpy().copy()
+            state = np.asarray(observation["robot_obs"][: self.state_dim], dtype=np.float32)
+            batch[STATE_KEY] = torch.from_numpy(state)[None]
+        actions = self.post(predict_chunk(self.policy, self.pre(batch), [rng]))
+        a = actions.detach().float().cpu().numpy()[0].copy()
         if a.shape[-1] < 7:
             raise CheckpointError(f"the policy outputs {a.shape[-1]}-D actions; CALVIN needs 7")
-        a = a[..., :7]
-        a[..., 6] = np.where(a[..., 6] > 0, 1.0, -1.0)
-        return list(a)
+        a = a[:, :7]
+        a[:, 6] = np.where(a[:, 6] > 0, 1.0, -1.0)
+        return a
 
 
 def chain_jobs(cfg: CalvinEvalConfig, protocol: cs.Protocol) -> list[ChainJob]:
