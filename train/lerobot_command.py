@@ -118,16 +118,28 @@ def lerobot_command(cfg: TrainConfig) -> tuple[list[str], list[str]]:
         notes.append(f"lerobot-train has no gradient accumulation (this run: {cfg.grad_accum})")
     if cfg.allow_incomplete:
         notes.append("lerobot-train trains on complete stores only (no --allow-incomplete)")
+    from sam3d.train.keys import key_map
+
+    renames = key_map(manifest, ds_meta.camera_keys)
+    if renames:
+        pairs = ", ".join(f"{a} -> {b}" for a, b in renames.items())
+        notes.append(
+            f"this dataset's keys are not lerobot's own names ({pairs}): lerobot-train's --rename_map needs "
+            "a pretrained checkpoint and lerobot chunks only a feature named `action`; `sam3d train` renames "
+            "them itself"
+        )
     return args, notes
 
 
 def _episodes_option(store: Path, ds_meta) -> list[str]:
-    """`--dataset.episodes=[...]` when the journal marks episodes rejected (`sam3d annotate --edits`):
-    lerobot-train then samples the others only."""
+    """`--dataset.episodes=[...]` when the journal marks episodes rejected (`sam3d annotate --edits`) or
+    the manifest records episodes absent from a partial local copy: lerobot-train then samples the others
+    only."""
     from sam3d.schemas.store import read_journal, rejected_episodes
-    from sam3d.train.store_checks import training_episodes
+    from sam3d.train.store_checks import read_store_manifest, training_episodes
 
-    if not rejected_episodes(read_journal(store)[0]):
+    absent = read_store_manifest(store).source.absent_episodes
+    if not rejected_episodes(read_journal(store)[0]) and not absent:
         return []
     return [f"--dataset.episodes={_value(training_episodes(store, ds_meta, hint='')[0])}"]
 

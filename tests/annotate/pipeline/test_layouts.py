@@ -78,6 +78,10 @@ def test_layout_inspects_annotates_verifies_and_trains(tmp_path, layout, cameras
     assert resolved["camera_order"] == [
         c if c.startswith("observation.") else f"observation.images.{c}" for c in cameras
     ]
+    if layout == "libero_openpi":  # lerobot-train's path says what it cannot rename, not silently wrong
+        code, output = sam3d("train", "--cache", store, "--out", tmp_path / "lr", "--print-lerobot-command")
+        assert code == 0 and "lerobot-train" in output, output
+        assert "keys are not lerobot's own names (image -> observation.images.image," in output, output
 
 
 def test_partial_v3_copy(tmp_path):
