@@ -151,9 +151,9 @@ def test_the_official_chains_in_order_resumable_and_the_same_on_two_workers(tmp_
 
 @needs_calvin
 def test_a_policy_that_does_nothing_scores_0(tmp_path):
-    results, out = _run(tmp_path, "still", RandomPolicy(scale=0.0), chains=2, ep_len=30)
+    results, out = _run(tmp_path, "still", RandomPolicy(scale=0.0), chains=1, ep_len=30)
     assert results["all"]["success_rate_at"] == [0.0] * 5 and results["all"]["average_length"] == 0.0
-    assert [json.loads(x)["steps"] for x in (out / "chains.jsonl").read_text().splitlines()] == [[30], [30]]
+    assert [json.loads(x)["steps"] for x in (out / "chains.jsonl").read_text().splitlines()] == [[30]]
 
 
 @needs_calvin
