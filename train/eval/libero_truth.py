@@ -4,7 +4,8 @@ touches what.
 - `InstanceCamera`: MuJoCo's segmentation of a camera, mapped to robosuite's instances
   (`model.geom_ids_to_instances`) and turned into the LIBERO datasets' orientation (the simulator's image
   rotated 180 degrees, `libero_env.dataset_view`).
-- `ContactLog`: per step, whether both finger pads touch an object (robosuite's `_check_grasp`: a grasp)
+- `ContactLog`: per step, whether both fingers touch an object (robosuite's `_check_grasp` over the two
+  fingers' geoms: a grasp)
   and whether any finger touches a fixture (a press); `windows` turns the runs into a stage's frames.
 """
 
@@ -79,9 +80,10 @@ class ContactLog:
         gripper = inner.robots[0].gripper
         self.gripper = gripper
         m = inner.sim.model
-        self.fingers = {
-            m.geom_name2id(g) for key in ("left_finger", "right_finger") for g in gripper.important_geoms[key]
-        }
+        # Both fingers (pads or the finger bodies) on the object is a hold: a mug taken by its rim or
+        # handle touches the finger bodies, not always both pads.
+        self.finger_groups = [list(gripper.important_geoms[k]) for k in ("left_finger", "right_finger")]
+        self.fingers = {m.geom_name2id(g) for group in self.finger_groups for g in group}
         self.fixture_geoms = {n: set(self.scene.geoms(n)) for n in pressable}
         self.held: list[str | None] = []
         self.touch: list[str | None] = []
@@ -90,7 +92,11 @@ class ContactLog:
 
     def record(self) -> None:
         held = next(
-            (o for o in self.objects if self.inner._check_grasp(self.gripper, self.inner.objects_dict[o])),
+            (
+                o
+                for o in self.objects
+                if self.inner._check_grasp(self.finger_groups, self.inner.objects_dict[o])
+            ),
             None,
         )
         touched = self.scene.contacts(self.fingers)
