@@ -2,10 +2,10 @@
 
 `data/libero_expert_traces.npz` holds, per episode, the 8-D state and 7-D action the expert recorded and
 the simulator's truth (`sam3d.schemas.sim_truth.SimTruth`: each stage's window from the finger contacts).
-It was written by `benchmarks/expert_boundaries.py --suite 10 --tasks 0,1,7 --states 1 --save ...` on
-LIBERO-10's multi-stage pick-and-place tasks in three variants: plain, regrasp (the first object let go
-mid-carry and grasped again) and press (between the two pick-and-places, the hand closed on nothing
-presses the basket's rim).
+It was written by `benchmarks/expert_boundaries.py --suite 10 --tasks 0,1,4,6,7 --states 2 --save ...`
+(30 episodes) on LIBERO-10's multi-stage pick-and-place tasks in three variants: plain, regrasp (the first
+object let go mid-carry and grasped again) and press (between the two pick-and-places, the hand closed on
+nothing presses the basket's rim or the first plate).
 """
 
 from __future__ import annotations
@@ -56,7 +56,7 @@ def test_boundaries_on_the_experts_simulated_traces():
             counted += 1
             inside += lo <= sub.start_frame <= hi
         variants.add(truth.variant)
-    assert variants == {"plain", "regrasp", "press"} and counted >= 8
+    assert variants == {"plain", "regrasp", "press"} and counted >= 30
     assert inside / counted >= 0.9, (inside, counted)
 
 
