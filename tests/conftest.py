@@ -36,6 +36,7 @@ LONG_MODULES = (
     "tests/train/eval/test_libero_env.py",
     "tests/train/eval/test_calvin.py",
     "tests/train/eval/test_calvin_oracle.py",
+    "tests/train/eval/test_libero_expert.py",
     "tests/annotate/pipeline/test_kill_resume.py",
     "tests/test_store_compat.py",
     "tests/annotate/pipeline/test_demo.py",
