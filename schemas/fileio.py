@@ -87,6 +87,21 @@ def remove_temporaries(root: str | Path, *, skip: tuple[str, ...] = ()) -> None:
                 (Path(parent) / f).unlink(missing_ok=True)
 
 
+@contextmanager
+def file_lock(lock: str | Path) -> Iterator[None]:
+    """An exclusive advisory lock (`flock`) on the file `lock`, made if absent, held for the block: one
+    writer at a time across processes."""
+    import fcntl
+
+    fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        fcntl.flock(fd, fcntl.LOCK_UN)
+        os.close(fd)
+
+
 def atomic_write(path: str | Path, data: bytes | str) -> None:
     """Write `data` (bytes, or text as UTF-8) to `path` atomically (see `atomic_path`)."""
     with atomic_path(path) as tmp:

@@ -17,14 +17,12 @@ Around it this module adds what a resumable, sharded run needs:
 
 from __future__ import annotations
 
-import fcntl
-import os
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
 from sam3d.schemas import layout
-from sam3d.schemas.fileio import atomic_write
+from sam3d.schemas.fileio import atomic_write, file_lock
 from sam3d.schemas.records import JournalEntry
 from sam3d.schemas.store import done_episodes, read_journal, rejected_episodes, repair_journal
 
@@ -35,13 +33,8 @@ LOCK_FILE = "journal.lock"
 def journal_lock(root: str | Path) -> Iterator[None]:
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
-    fd = os.open(root / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o644)
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX)
+    with file_lock(root / LOCK_FILE):
         yield
-    finally:
-        fcntl.flock(fd, fcntl.LOCK_UN)
-        os.close(fd)
 
 
 def _write(root: Path, entries: list[JournalEntry]) -> None:

@@ -19,9 +19,7 @@ under a lock and refuses a stale write (`EditsConflict`): a concurrent save neve
 
 from __future__ import annotations
 
-import fcntl
 import json
-import os
 import tomllib
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
@@ -31,7 +29,7 @@ from typing import Any, Literal
 
 from sam3d.annotate.subtasks.overrides import parse_subtasks
 from sam3d.errors import UserError
-from sam3d.schemas.fileio import atomic_write, sha256_bytes
+from sam3d.schemas.fileio import atomic_write, file_lock, sha256_bytes
 from sam3d.schemas.records import SubtaskSpec
 
 VERSION = 1
@@ -247,14 +245,8 @@ def _toml(v: Any) -> str:
 
 @contextmanager
 def _locked(path: Path) -> Iterator[None]:
-    lock = path.parent / f".{path.name}.lock"
-    fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX)
+    with file_lock(path.parent / f".{path.name}.lock"):
         yield
-    finally:
-        fcntl.flock(fd, fcntl.LOCK_UN)
-        os.close(fd)
 
 
 def read_current(path: Path) -> tuple[Edits, str]:

@@ -30,7 +30,7 @@ from sam3d.schemas.sim_truth import SimTruth, write_truth
 from sam3d.schemas.sim_truth import Stage as TruthStage
 from sam3d.train.eval import libero_env as le
 from sam3d.train.eval.libero_expert import Expert, Scene, Stage, goal_stages, owner_of
-from sam3d.train.eval.libero_rollouts import features
+from sam3d.train.eval.libero_rollouts import new_dataset
 from sam3d.train.eval.libero_setup import LiberoUnavailable
 from sam3d.train.eval.libero_truth import CAMERA_NAMES, ContactLog, InstanceCamera
 
@@ -189,25 +189,8 @@ def write_expert_dataset(
     pick-and-place tasks as a LeRobot v3 dataset at `root` (must not exist), with `sim_truth/` beside
     them. Tasks that are not pick-and-place are skipped; an episode stops after `max_steps` frames (a
     short one for tests). -> one report per episode written."""
-    le.prepare_libero()
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
     root = Path(root)
-    if root.exists():
-        raise FileExistsError(f"{root} already exists; choose a new folder for the dataset")
-    tasks = le.suite_tasks(suite)
-    bad = [t for t in task_ids if not 0 <= t < len(tasks)]
-    if bad:
-        raise ValueError(f"{suite} has tasks 0..{len(tasks) - 1}; {bad} do not exist")
-    ds = LeRobotDataset.create(
-        repo_id=repo_id,
-        fps=10,
-        features=features(),
-        root=root,
-        robot_type="panda",
-        use_videos=True,
-        video_backend="pyav",
-    )
+    ds, tasks = new_dataset(root, suite, task_ids, repo_id)
     reports: list[EpisodeReport] = []
     total = len(task_ids) * episodes_per_task * len(variants)
     with console.progress(f"expert episodes {suite}", total=total, unit="episode", enabled=progress) as bar:

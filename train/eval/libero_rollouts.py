@@ -62,18 +62,9 @@ class ScriptedReach:
         return np.clip(a, -1.0, 1.0)
 
 
-def write_rollout_dataset(
-    root: str | Path,
-    suite: str = "libero_spatial",
-    task_ids: tuple[int, ...] = (0, 1),
-    episodes_per_task: int = 2,
-    steps: int = 24,
-    seed: int = 0,
-    repo_id: str = "sam3d/libero-rollouts",
-    progress: bool = True,
-):
-    """Roll out `episodes_per_task` episodes of `steps` frames for each task (trial i from fixed initial state
-    i) and write them as a LeRobot v3 dataset at `root` (must not exist). Returns the reopened dataset."""
+def new_dataset(root: str | Path, suite: str, task_ids, repo_id: str):
+    """-> (an empty LeRobot v3 dataset in the LIBERO datasets' layout at `root`, which must not exist; the
+    suite's tasks), after checking that every id of `task_ids` is one of the suite's tasks."""
     le.prepare_libero()
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -93,6 +84,22 @@ def write_rollout_dataset(
         use_videos=True,
         video_backend="pyav",
     )
+    return ds, tasks
+
+
+def write_rollout_dataset(
+    root: str | Path,
+    suite: str = "libero_spatial",
+    task_ids: tuple[int, ...] = (0, 1),
+    episodes_per_task: int = 2,
+    steps: int = 24,
+    seed: int = 0,
+    repo_id: str = "sam3d/libero-rollouts",
+    progress: bool = True,
+):
+    """Roll out `episodes_per_task` episodes of `steps` frames for each task (trial i from fixed initial state
+    i) and write them as a LeRobot v3 dataset at `root` (must not exist). Returns the reopened dataset."""
+    ds, tasks = new_dataset(root, suite, task_ids, repo_id)
     total = len(task_ids) * episodes_per_task * steps
     with console.progress(f"rolling out {suite}", total=total, unit="frame", enabled=progress) as bar:
         for tid in task_ids:
@@ -119,6 +126,8 @@ def write_rollout_dataset(
             finally:
                 env.close()
     ds.finalize()
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
     return LeRobotDataset(repo_id, root=root, video_backend="pyav")
 
 
