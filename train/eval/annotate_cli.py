@@ -1,7 +1,6 @@
 """`sam3d eval annotate`'s options (registered on `sam3d eval` in `train/eval/cli.py`); the work is in
-`annotate_eval.run`. Exit codes: 0 done; 1 `--suite calvin` with CALVIN installed (not implemented yet);
-2 bad input; 4 the simulator is not installed (LIBERO, CALVIN); a failed `sam3d annotate` passes its exit
-code on.
+`annotate_eval.run`. Exit codes: 0 done; 2 bad input; 4 the simulator is not installed (LIBERO, CALVIN);
+a failed `sam3d annotate` passes its exit code on.
 """
 
 from __future__ import annotations
@@ -39,8 +38,13 @@ def annotate_cmd(
         None, "--tasks", help="Task ids of the suite: START:STOP (e.g. 0:3) or 0,2,5 (default: every task)."
     ),
     episodes: int = typer.Option(
-        1, "--episodes", min=1, help="Expert episodes per task (trial i starts from fixed initial state i)."
+        1,
+        "--episodes",
+        min=1,
+        help="Expert episodes per task (trial i starts from fixed initial state i); --suite calvin: windows "
+        "(window k starts as official chain k, with its first subtask).",
     ),
+    steps: int = typer.Option(48, "--steps", min=2, help="--suite calvin: frames per window."),
     variants: str = typer.Option(
         "plain",
         "--variants",
@@ -100,14 +104,10 @@ def annotate_cmd(
             from sam3d.train.eval.calvin_setup import require_calvin
 
             require_calvin()  # not installed: exit 4, saying how to install it
-            raise fail(
-                "--suite calvin: calvin_env is installed, but scoring CALVIN episodes against its truth is "
-                "not implemented yet (docs/eval-annotate.md#calvin)",
-                code=1,
-            )
-        from sam3d.train.eval import libero_env as le
+        else:
+            from sam3d.train.eval import libero_env as le
 
-        le.prepare_libero()
+            le.prepare_libero()
         cfg = AnnotateEvalConfig(
             suite=suite,
             out=out,
@@ -130,6 +130,7 @@ def annotate_cmd(
             )
             + tuple(ctx.args),
             progress=progress,
+            steps=steps,
         )
         results = run(cfg)
     from sam3d.train.eval.annotate_eval import table

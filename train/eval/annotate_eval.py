@@ -25,6 +25,10 @@ TINY_NOTE = (
     "--preset tiny: the detector, SAM2 and teacher have random weights; these scores are what random "
     "weights give and say nothing about the real models."
 )
+CALVIN_NOTE = (
+    "--suite calvin: one window per episode, one stage (the instruction's task), so boundary accuracy is n/a; "
+    "expert success is the task oracle's verdict on env D's scripted (not expert) rollouts."
+)
 ORACLE_NOTE = "--grounding oracle: the simulator's true masks through the token rule and teacher."
 COLUMNS = [
     ("target_hit_rate", "hit rate"),
@@ -55,6 +59,7 @@ class AnnotateEvalConfig:
     grounding: str = "models"
     annotate_args: tuple[str, ...] = field(default_factory=tuple)  # more `sam3d annotate` options
     progress: bool = True
+    steps: int = 48  # --suite calvin: frames per window
 
     @property
     def resolved_preset(self) -> str:
@@ -75,18 +80,28 @@ def expert_episodes(cfg: AnnotateEvalConfig) -> Path:
         if not has_truth(cfg.dataset):
             raise EvalAnnotateError(f"--dataset {cfg.dataset}: no sim_truth/ beside its episodes")
         return cfg.dataset
-    from sam3d.train.eval import libero_env as le
-    from sam3d.train.eval.libero_expert_episodes import write_expert_dataset
-
     root = cfg.out / "episodes"
     marker = cfg.out / "episodes.json"
     wanted = {"suite": cfg.suite, "tasks": cfg.tasks, "episodes": cfg.episodes, "variants": cfg.variants}
+    if cfg.suite == "calvin":
+        wanted = {"suite": "calvin", "windows": cfg.episodes, "steps": cfg.steps}
+    split = root / "training" if cfg.suite == "calvin" else root  # the CALVIN reader's split folder
     if marker.is_file() and json.loads(marker.read_text()).get("request") == json.loads(json.dumps(wanted)):
-        return root
+        return split
     if root.exists():
         raise EvalAnnotateError(
             f"{root} holds other episodes (or an unfinished run); remove it or choose another --out"
         )
+    if cfg.suite == "calvin":  # env D's rollouts of the first official chains' first subtasks, with truth
+        from sam3d.train.eval.calvin_rollouts import write_rollouts
+
+        with console.library_log(cfg.out / "expert.log"):
+            write_rollouts(root, cfg.episodes, cfg.steps, progress=cfg.progress, truth=True)
+        atomic_write_json(marker, {"request": wanted})
+        return split
+    from sam3d.train.eval import libero_env as le
+    from sam3d.train.eval.libero_expert_episodes import write_expert_dataset
+
     suite = le.SUITES[cfg.suite]
     tasks = cfg.tasks if cfg.tasks is not None else tuple(range(len(le.suite_tasks(suite))))
     with console.library_log(cfg.out / "expert.log"):
@@ -110,6 +125,8 @@ def run(cfg: AnnotateEvalConfig) -> dict:
     notes = [TINY_NOTE] if cfg.resolved_preset == "tiny" and cfg.grounding != "oracle" else []
     if cfg.grounding == "oracle":
         notes.append(ORACLE_NOTE)
+    if cfg.suite == "calvin":
+        notes.append(CALVIN_NOTE)
     results = {
         "suites": {
             s: {**g["all"], "by_kind": {k: v for k, v in g.items() if k != "all"}} for s, g in scores.items()

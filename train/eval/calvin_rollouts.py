@@ -40,15 +40,26 @@ def training_annotations() -> dict[str, list[str]]:
 
 
 def write_rollouts(
-    out: str | Path, windows: int = 2, steps: int = 24, seed: int = 0, progress: bool = True
+    out: str | Path,
+    windows: int = 2,
+    steps: int = 24,
+    seed: int = 0,
+    progress: bool = True,
+    truth: bool = False,
 ) -> Path:
-    """Roll out `windows` language windows of `steps` frames in env D; returns the split folder written."""
+    """Roll out `windows` language windows of `steps` frames in env D; returns the split folder written.
+    `truth`: the simulator's truth beside it too (`calvin_truth`: SPLIT/sim_truth/)."""
     out = Path(out)
     if out.exists():
         raise FileExistsError(f"{out} already exists; choose a new folder for the dataset")
     protocol = cs.load_protocol()
     phrasings = training_annotations()
     chains = cs.official_sequences(windows)
+    recorder = None
+    if truth:
+        from sam3d.train.eval.calvin_truth import TruthRecorder
+
+        recorder = TruthRecorder(protocol.oracle)
     # Written in a temporary folder beside OUT and renamed onto it when complete: no half-written dataset.
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp_root = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
@@ -61,8 +72,10 @@ def write_rollouts(
                 "rolling out CALVIN env D", total=windows * steps, unit="frame", enabled=progress
             ) as bar:
                 indx = [
-                    _window(env, protocol, split, k * steps, steps, state, seed * 1000 + k, bar)
-                    for k, (state, _) in enumerate(chains)
+                    _window(
+                        env, protocol, split, k * steps, steps, state, seed * 1000 + k, bar, recorder, seq[0]
+                    )
+                    for k, (state, seq) in enumerate(chains)
                 ]
         finally:
             env.close()
@@ -72,6 +85,8 @@ def write_rollouts(
         np.save(split / "lang_annotations" / "auto_lang_ann.npy", lang, allow_pickle=True)
         np.save(split / "scene_info.npy", {SCENE: [0, windows * steps - 1]}, allow_pickle=True)
         np.save(split / "ep_start_end_ids.npy", np.asarray(indx, dtype=np.int64))
+        if recorder is not None:
+            recorder.write(split, anns)
         tmp_root.rename(out)
     except BaseException:
         shutil.rmtree(tmp_root, ignore_errors=True)
@@ -80,13 +95,17 @@ def write_rollouts(
 
 
 def _window(
-    env, protocol, split: Path, first: int, steps: int, state: dict, seed: int, bar
+    env, protocol, split: Path, first: int, steps: int, state: dict, seed: int, bar, recorder=None, task=""
 ) -> tuple[int, int]:
     """Frames `first`.. of one window from the initial scene `state`; returns (first, last) frame ids."""
     robot_obs, scene_obs = protocol.state_for(state)
     obs = env.reset(robot_obs=robot_obs, scene_obs=scene_obs)
     script = ScriptedReach(steps, seed=seed)
+    if recorder is not None:
+        recorder.begin(env, task)
     for t in range(steps):
+        if recorder is not None:  # before the step: the scene and cameras as `obs` saw them
+            recorder.frame(env, t)
         rel = script.action(t).astype(np.float64)
         rel[6] = -1.0 if rel[6] > 0 else 1.0  # LIBERO's +1 closes the gripper; CALVIN's -1 does
         nxt, _, _, _ = env.step(rel)
