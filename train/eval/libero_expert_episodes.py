@@ -30,7 +30,7 @@ from sam3d.schemas.sim_truth import SimTruth, write_truth
 from sam3d.schemas.sim_truth import Stage as TruthStage
 from sam3d.train.eval import libero_env as le
 from sam3d.train.eval.libero_expert import Expert, Scene, Stage, goal_stages, owner_of
-from sam3d.train.eval.libero_rollouts import new_dataset
+from sam3d.train.eval.libero_rollouts import dataset_frame, new_dataset
 from sam3d.train.eval.libero_setup import LiberoUnavailable
 from sam3d.train.eval.libero_truth import CAMERA_NAMES, ContactLog, InstanceCamera
 
@@ -155,15 +155,7 @@ def _record(ds: Any, env: Any, obs: dict, planned: Planned, seed: int, max_steps
     seg = InstanceCamera(env._env.env, le.ENV_RESOLUTION)
 
     def frame(obs: dict, action: np.ndarray) -> None:
-        ds.add_frame(
-            {
-                "observation.images.image": le.dataset_view(obs["pixels"]["image"]),
-                "observation.images.image2": le.dataset_view(obs["pixels"]["image2"]),
-                "observation.state": le.robot_state(obs),
-                "action": action,
-                "task": planned.instruction,
-            }
-        )
+        ds.add_frame(dataset_frame(obs, action, planned.instruction))
         for cam, key in CAMERA_NAMES.items():
             labels[key].append(seg.labels(cam, objects))
 

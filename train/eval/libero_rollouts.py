@@ -62,6 +62,17 @@ class ScriptedReach:
         return np.clip(a, -1.0, 1.0)
 
 
+def dataset_frame(obs: dict, action: np.ndarray, instruction: str) -> dict:
+    """One frame of the LIBERO datasets' layout (`features()`) from an observation and the action taken."""
+    return {
+        "observation.images.image": le.dataset_view(obs["pixels"]["image"]),
+        "observation.images.image2": le.dataset_view(obs["pixels"]["image2"]),
+        "observation.state": le.robot_state(obs),
+        "action": action,
+        "task": instruction,
+    }
+
+
 def new_dataset(root: str | Path, suite: str, task_ids, repo_id: str):
     """-> (an empty LeRobot v3 dataset in the LIBERO datasets' layout at `root`, which must not exist; the
     suite's tasks), after checking that every id of `task_ids` is one of the suite's tasks."""
@@ -111,15 +122,7 @@ def write_rollout_dataset(
                     script = ScriptedReach(steps, seed=seed * 1000 + tid * 100 + ep)
                     for t in range(steps):
                         action = script.action(t)
-                        ds.add_frame(
-                            {
-                                "observation.images.image": le.dataset_view(obs["pixels"]["image"]),
-                                "observation.images.image2": le.dataset_view(obs["pixels"]["image2"]),
-                                "observation.state": le.robot_state(obs),
-                                "action": action,
-                                "task": task.instruction,
-                            }
-                        )
+                        ds.add_frame(dataset_frame(obs, action, task.instruction))
                         obs, _, _, _, _ = env.step(action)
                         bar.advance()
                     ds.save_episode()
